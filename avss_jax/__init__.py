@@ -1,0 +1,24 @@
+"""avss_jax: the servo-hydraulic quarter-car active suspension of Pedro & Dahunsi (2011) in JAX."""
+
+import jax as _jax
+
+# MODEL-NOTES 10: the states span ~16 orders of magnitude; float32 loses millimetres of travel.
+_jax.config.update("jax_enable_x64", True)
+
+from . import plant as plant  # noqa: E402
+from .controllers import AbstractController as AbstractController  # noqa: E402
+from .controllers import Measurement as Measurement  # noqa: E402
+from .controllers import OpenLoop as OpenLoop  # noqa: E402
+from .params import PlantParams as PlantParams  # noqa: E402
+from .reference import Prefilter as Prefilter  # noqa: E402
+from .reference import StepSequence as StepSequence  # noqa: E402
+from .roads import ISO8608 as ISO8608  # noqa: E402
+from .roads import Bump as Bump  # noqa: E402
+from .roads import Flat as Flat  # noqa: E402
+from .roads import Sine as Sine  # noqa: E402
+from .roads import Step as Step  # noqa: E402
+from .simulate import Simulator as Simulator  # noqa: E402
+from .simulate import Solution as Solution  # noqa: E402
+from .simulate import Status as Status  # noqa: E402
+from .simulate import simulate as simulate  # noqa: E402
+from .simulate import simulate_jit as simulate_jit  # noqa: E402

@@ -1,0 +1,141 @@
+"""Exact input-output feedback linearisation with pole placement, eqs (19)-(42)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ..params import PlantParams, _f, check_nonnegative
+from ..plant import drift, input_vector, travel
+from ..reference import Prefilter, char_poly
+from ._base import AbstractController
+
+# eq (39): the paper's poles, exactly as printed.
+PAPER_POLES = ((-0.7, 2.43e-7), (-0.7, -2.43e-7), (-0.75, 2.67e-7), (-0.75, -2.67e-7))
+
+
+def lie_derivatives(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, ""] | float = 0.0):
+    """`[h, Lf h, Lf^2 h, Lf^3 h, Lf^4 h]` and `Lg Lf^3 h` at `x`, eqs (20)-(23), by nested `jvp`.
+
+    `f` is the drift of `model` (use a smoothed model: the exact `sqrt|v|` damper term has an
+    infinite derivative at zero velocity, MODEL-NOTES 4), plus the road term `kt w / mu` when a
+    measured `w` is fed forward (eq (10)). `g = [0, 0, 0, 0, 0, Kv / tau]`, eq (9).
+
+    **Returns:** `(L, LgLf3h)` with `L` of shape (5,).
+    """
+    bump = jnp.zeros(6).at[3].set(model.kt * w / model.mu)
+
+    def f(z):
+        return drift(z, model) + bump
+
+    def lie(k):
+        if k == 0:
+            return travel
+        prev = lie(k - 1)
+        return lambda z: jax.jvp(prev, (z,), (f(z),))[1]
+
+    L = jnp.stack([lie(k)(x) for k in range(5)])
+    LgLf3h = jax.jvp(lie(3), (x,), (input_vector(model),))[1]
+    return L, LgLf3h
+
+
+def relative_degree(x: Float[Array, " 6"], model: PlantParams, tol: float = 1e-12) -> int:
+    """The smallest `r` with `Lg Lf^(r-1) h != 0` at `x` (relative to the size of `Lg Lf^3 h`)."""
+    g = input_vector(model)
+
+    def f(z):
+        return drift(z, model)
+
+    fn = travel
+    vals = []
+    for _ in range(6):
+        vals.append(float(jax.jvp(fn, (x,), (g,))[1]))
+        fn = (lambda prev: (lambda z: jax.jvp(prev, (z,), (f(z),))[1]))(fn)
+    scale = max(abs(v) for v in vals)
+    for r, v in enumerate(vals, start=1):
+        if abs(v) > tol * scale:
+            return r
+    return 0
+
+
+class FBL(AbstractController):
+    """Exact input-output feedback linearisation, eq (38) with the tracking law (41).
+
+    `u = (nu - Lf^4 h) / (Lg Lf^3 h)`, `nu = r'''' - a3 e''' - a2 e'' - a1 e' - a0 e`, where
+    `e^(i) = Lf^i h - r^(i)` (eq (40)), `s^4 + a3 s^3 + a2 s^2 + a1 s + a0 = prod (s - p_i)` over
+    the configured `poles` (eqs (37), (42)), and `r^(i)` come from the reference `prefilter`.
+    The Lie derivatives come from autodiff of the (smoothed) design `model`.
+
+    Guards (MODEL-NOTES 5): `Lg Lf^3 h` goes to 0 as `|x5| -> Ps`, the actuator's force limit.
+    - `g_floor` (>= 0): `|Lg Lf^3 h|` is floored at `g_floor` times its value at the origin
+      (0 disables the floor);
+    - `saturate`: clip `u` to `±u_max`.
+    Samples where each acted are counted. With both off, a non-finite or exactly singular `u` is
+    returned as NaN, which the simulator reports as `controller_failure`.
+
+    `feedforward_w`: feed the road height forward (it is not measurable on a car; off by default).
+    """
+
+    model: PlantParams
+    poles_re: Float[Array, " 4"]
+    poles_im: Float[Array, " 4"]
+    prefilter: Prefilter = Prefilter()
+    g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
+    u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
+    saturate: bool = eqx.field(static=True, default=True)
+    feedforward_w: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        check_nonnegative(self, ("g_floor",))
+
+    @property
+    def coeffs(self) -> Float[Array, " 4"]:
+        """`[a3, a2, a1, a0]` of the characteristic polynomial (eq (37))."""
+        return char_poly(self.poles_re + 1j * self.poles_im)
+
+    def init(self, plant, Ts):
+        A, B, Ad, Bd = self.prefilter.matrices(Ts)
+        _, g0 = lie_derivatives(jnp.zeros(6), self.model)
+        z = jnp.zeros(())
+        return {"z": jnp.zeros(4), "Ad": Ad, "Bd": Bd, "A": A, "B": B, "g0": g0,
+                "n_floor": z, "n_sat": z}
+
+    def step(self, state, t, measurement, reference):
+        rd = self.prefilter.derivatives(state["z"], reference, state["A"], state["B"])
+        z_next = state["Ad"] @ state["z"] + state["Bd"] * reference
+        w = measurement.w if self.feedforward_w else 0.0
+        L, g = lie_derivatives(measurement.x, self.model, w)
+        a = self.coeffs
+        e = L[:4] - rd[:4]
+        nu = rd[4] - a[0] * e[3] - a[1] * e[2] - a[2] * e[1] - a[3] * e[0]
+        floor = self.g_floor * jnp.abs(state["g0"])
+        floored = jnp.abs(g) < floor
+        sign = jnp.where(g >= 0, 1.0, -1.0)
+        g_used = jnp.where(floored, sign * floor, g)
+        safe = jnp.where(g_used == 0, 1.0, g_used)
+        u_raw = jnp.where(g_used == 0, jnp.nan, (nu - L[4]) / safe)
+        if self.saturate:
+            sat = jnp.abs(u_raw) > self.u_max
+            u = jnp.clip(u_raw, -self.u_max, self.u_max)
+        else:
+            sat, u = jnp.array(False), u_raw
+        new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
+        return u, new
+
+    def counters(self, state):
+        return {"n_g_floor": state["n_floor"], "n_saturated": state["n_sat"]}
+
+
+def poles_to_arrays(poles) -> tuple[Array, Array]:
+    """`[(re, im), ...]` or `[re, ...]` (real poles) to `(poles_re, poles_im)` arrays."""
+    re, im = [], []
+    for p in poles:
+        if isinstance(p, (list, tuple)):
+            re.append(float(p[0]))
+            im.append(float(p[1]))
+        else:
+            re.append(float(p))
+            im.append(0.0)
+    return jnp.asarray(re), jnp.asarray(im)

@@ -1,0 +1,498 @@
+"""The NNIOL model: neural-network discrete input-output linearisation, eqs (43)-(48), Table 3.
+
+The plant output is modelled as input-affine in the delayed control (eq (43)):
+
+    y(k) = f(phi_f(k)) + g(phi_g(k)) * u(k - d),
+
+with `f` and `g` two one-hidden-layer tanh MLPs with a linear output neuron (eq (49), Table 3)
+and `d` the time delay (Table 3: `d = 1`). Because the model is affine in `u(k - d)`, the
+feedback-linearising law of eqs (44)-(47) is simply `u = (nu - f) / g`.
+
+**Regressors (NNSYSID `nniol` convention).** NNSYSID specifies a model by `NN = [na nb nk]`:
+`na` past outputs, `nb` inputs starting at delay `nk`. In an input-affine model the newest of
+those `nb` inputs, `u(k - nk)`, is pulled out as the multiplier of `g`, so each network sees
+`nb - 1` past inputs. With `n_a = n_af`, `n_b = n_bf`:
+
+    phi_f(k) = [y(k-1), ..., y(k-n_af), u(k-d-1), ..., u(k-d-n_bf+1)]      (n_af + n_bf - 1)
+    phi_g(k) = [y(k-1), ..., y(k-n_ag), u(k-d-1), ..., u(k-d-n_bg+1)]      (n_ag + n_bg - 1)
+
+For `d = 1` this is exactly eq (43): `f[y(k-1..k-n_af), u(k-2..k-n_bf)]`. With Table 3
+(`n_af = n_bf = 2`, `n_ag = n_bg = 1`) the f-network sees `[y(k-1), y(k-2), u(k-2)]` and the
+g-network sees `[y(k-1)]`. The first `max_lag = max(n_af, n_ag, d + n_bf - 1, d + n_bg - 1)`
+samples of a record have an incomplete regressor and are dropped.
+
+**Scaling.** The data are small (`y ~ 1e-2` m, `u ~ 1e-3`), so the networks work in scaled
+units: every regressor entry is standardised, `(y - y_mean)/y_std` and `(u - u_mean)/u_std`,
+and the target is `(y(k) - y_mean)/y_std`. The multiplier `u(k - d)` is divided by `u_std` but
+*not* centred: centring it would move a `g`-dependent term into `f`, and `f` would then depend
+on `phi_g` too. With this choice the scaled model `y_s = F(phi_f_s) + G(phi_g_s) * u/u_std`
+maps to physical units as
+
+    f = y_mean + y_std * F,        g = (y_std / u_std) * G,
+
+so `NNIOLModel.f_value` and `NNIOLModel.g_value` are directly the `f~` and `g~` of eqs (46)-(47).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
+
+from .lm import RestartsResult, train_restarts
+
+__all__ = [
+    "NNIOLStructure",
+    "Scaling",
+    "NNIOLModel",
+    "make_regressors",
+    "nniol_residuals",
+    "nniol_filter_spec",
+    "fit_nniol",
+]
+
+
+class NNIOLStructure(eqx.Module):
+    """Lag orders, delay and hidden widths of the NNIOL model (eq (43), Table 3).
+
+    All fields are static ints: they fix array shapes.
+
+    **Arguments:**
+
+    - `n_af`: number of past outputs in `phi_f` (Table 3: 2).
+    - `n_bf`: NNSYSID `nb` of the f-network; `phi_f` holds `n_bf - 1` past inputs (Table 3: 2).
+    - `n_ag`: number of past outputs in `phi_g` (Table 3: 1).
+    - `n_bg`: NNSYSID `nb` of the g-network; `phi_g` holds `n_bg - 1` past inputs (Table 3: 1).
+    - `delay`: the time delay `d >= 1` of the multiplied input `u(k - d)` (Table 3: 1).
+    - `hidden_f`: hidden tanh units of the f-network (Table 3: 5).
+    - `hidden_g`: hidden tanh units of the g-network (Table 3: 3).
+    """
+
+    n_af: int = eqx.field(static=True, default=2)
+    n_bf: int = eqx.field(static=True, default=2)
+    n_ag: int = eqx.field(static=True, default=1)
+    n_bg: int = eqx.field(static=True, default=1)
+    delay: int = eqx.field(static=True, default=1)
+    hidden_f: int = eqx.field(static=True, default=5)
+    hidden_g: int = eqx.field(static=True, default=3)
+
+    def __check_init__(self):
+        for name in ("n_af", "n_bf", "n_ag", "n_bg", "delay", "hidden_f", "hidden_g"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"NNIOLStructure.{name} must be an int >= 1, got {value!r}")
+
+    @property
+    def n_phi_f(self) -> int:
+        """Length of `phi_f`: `n_af + n_bf - 1`."""
+        return self.n_af + self.n_bf - 1
+
+    @property
+    def n_phi_g(self) -> int:
+        """Length of `phi_g`: `n_ag + n_bg - 1`."""
+        return self.n_ag + self.n_bg - 1
+
+    @property
+    def max_lag(self) -> int:
+        """Oldest sample any regressor reaches back to; the first `max_lag` samples are dropped."""
+        return max(
+            self.n_af, self.n_ag, self.delay + self.n_bf - 1, self.delay + self.n_bg - 1
+        )
+
+    def to_dict(self) -> dict[str, int]:
+        """The fields as a plain dict (for the JSON sidecar of `avss_jax.model_io`)."""
+        return {
+            "n_af": self.n_af,
+            "n_bf": self.n_bf,
+            "n_ag": self.n_ag,
+            "n_bg": self.n_bg,
+            "delay": self.delay,
+            "hidden_f": self.hidden_f,
+            "hidden_g": self.hidden_g,
+        }
+
+
+class Scaling(eqx.Module):
+    """Affine scaling between physical and network units (see the module docstring).
+
+    **Arguments:**
+
+    - `y_mean`, `y_std`: mean and standard deviation of the output record (m).
+    - `u_mean`, `u_std`: mean and standard deviation of the input record.
+
+    The stds must be positive; `Scaling.from_data` guards against a constant record.
+    """
+
+    y_mean: Float[Array, ""]
+    y_std: Float[Array, ""]
+    u_mean: Float[Array, ""]
+    u_std: Float[Array, ""]
+
+    def __init__(
+        self,
+        y_mean: Float[ArrayLike, ""] = 0.0,
+        y_std: Float[ArrayLike, ""] = 1.0,
+        u_mean: Float[ArrayLike, ""] = 0.0,
+        u_std: Float[ArrayLike, ""] = 1.0,
+    ):
+        self.y_mean = jnp.asarray(y_mean, dtype=float)
+        self.y_std = jnp.asarray(y_std, dtype=float)
+        self.u_mean = jnp.asarray(u_mean, dtype=float)
+        self.u_std = jnp.asarray(u_std, dtype=float)
+
+    @classmethod
+    def from_data(cls, y: Float[ArrayLike, " N"], u: Float[ArrayLike, " N"]) -> Scaling:
+        """Mean/std of the training records; a zero std (constant record) is replaced by 1.
+
+        **Arguments:**
+
+        - `y`: output record (physical units).
+        - `u`: input record (physical units).
+
+        **Returns:**
+
+        A `Scaling`.
+        """
+        y = jnp.asarray(y, dtype=float)
+        u = jnp.asarray(u, dtype=float)
+        y_std = jnp.std(y)
+        u_std = jnp.std(u)
+        return cls(
+            jnp.mean(y),
+            jnp.where(y_std > 0, y_std, 1.0),
+            jnp.mean(u),
+            jnp.where(u_std > 0, u_std, 1.0),
+        )
+
+    def _phi_scales(self, n_y: int, n_u: int) -> tuple[Array, Array]:
+        mean = jnp.concatenate([jnp.full(n_y, self.y_mean), jnp.full(n_u, self.u_mean)])
+        std = jnp.concatenate([jnp.full(n_y, self.y_std), jnp.full(n_u, self.u_std)])
+        return mean, std
+
+
+class NNIOLModel(eqx.Module):
+    """NNIOL model `y(k) = f(phi_f) + g(phi_g) u(k-d)`, eq (43), with two tanh MLPs (Table 3).
+
+    The networks `f` and `g` act in scaled units; all public methods take and return physical
+    units (see the module docstring for the mapping).
+
+    **Arguments:**
+
+    - `structure`: the `NNIOLStructure` (static).
+    - `scaling`: the `Scaling` used for training; stored with the model.
+    - `f`: the f-network, `n_phi_f -> scalar`, `hidden_f` tanh units, linear output.
+    - `g`: the g-network, `n_phi_g -> scalar`, `hidden_g` tanh units, linear output.
+
+    Use `NNIOLModel.init` to build one with fresh random weights.
+    """
+
+    structure: NNIOLStructure = eqx.field(static=True)
+    scaling: Scaling
+    f: eqx.nn.MLP
+    g: eqx.nn.MLP
+
+    @classmethod
+    def init(
+        cls,
+        structure: NNIOLStructure | None = None,
+        scaling: Scaling | None = None,
+        *,
+        key: PRNGKeyArray,
+        dtype=None,
+    ) -> NNIOLModel:
+        """Fresh model with equinox's default (uniform, fan-in scaled) weight initialisation.
+
+        **Arguments:**
+
+        - `structure`: lag orders and widths (default `NNIOLStructure()`, Table 3).
+        - `scaling`: data scaling, usually `Scaling.from_data(y, u)` (default: identity).
+        - `key`: PRNG key for the weights.
+        - `dtype`: floating dtype of the weights (default: JAX's default float).
+
+        **Returns:**
+
+        An untrained `NNIOLModel`.
+        """
+        structure = NNIOLStructure() if structure is None else structure
+        scaling = Scaling() if scaling is None else scaling
+        kf, kg = jr.split(key)
+        f = eqx.nn.MLP(
+            in_size=structure.n_phi_f,
+            out_size="scalar",
+            width_size=structure.hidden_f,
+            depth=1,
+            activation=jnp.tanh,
+            dtype=dtype,
+            key=kf,
+        )
+        g = eqx.nn.MLP(
+            in_size=structure.n_phi_g,
+            out_size="scalar",
+            width_size=structure.hidden_g,
+            depth=1,
+            activation=jnp.tanh,
+            dtype=dtype,
+            key=kg,
+        )
+        return cls(structure=structure, scaling=scaling, f=f, g=g)
+
+    def _scale_phi(self, phi: Array, n_y: int) -> Array:
+        mean, std = self.scaling._phi_scales(n_y, phi.shape[-1] - n_y)
+        return (phi - mean) / std
+
+    def f_value(self, phi_f: Float[ArrayLike, "*batch n_phi_f"]) -> Float[Array, " *batch"]:
+        """`f~(phi_f)` of eqs (43) and (46), in physical output units.
+
+        **Arguments:**
+
+        - `phi_f`: `[y(k-1..k-n_af), u(k-d-1..k-d-n_bf+1)]` in physical units; leading batch
+          dimensions are allowed.
+
+        **Returns:**
+
+        `f~` such that `y(k) = f~ + g~ u(k-d)`.
+        """
+        phi_f = jnp.asarray(phi_f)
+        n_y = self.structure.n_af
+
+        def one(phi):
+            return self.f(self._scale_phi(phi, n_y))
+
+        value = jnp.vectorize(one, signature="(n)->()")(phi_f)
+        return self.scaling.y_mean + self.scaling.y_std * value
+
+    def g_value(self, phi_g: Float[ArrayLike, "*batch n_phi_g"]) -> Float[Array, " *batch"]:
+        """`g~(phi_g)` of eqs (43) and (47), in physical units (output per unit input).
+
+        **Arguments:**
+
+        - `phi_g`: `[y(k-1..k-n_ag), u(k-d-1..k-d-n_bg+1)]` in physical units; leading batch
+          dimensions are allowed.
+
+        **Returns:**
+
+        `g~` such that `y(k) = f~ + g~ u(k-d)`; eq (48) then gives `b(x) = 1/g~`.
+        """
+        phi_g = jnp.asarray(phi_g)
+        n_y = self.structure.n_ag
+
+        def one(phi):
+            return self.g(self._scale_phi(phi, n_y))
+
+        value = jnp.vectorize(one, signature="(n)->()")(phi_g)
+        return (self.scaling.y_std / self.scaling.u_std) * value
+
+    def predict_from_regressors(
+        self,
+        phi_f: Float[ArrayLike, "M n_phi_f"],
+        phi_g: Float[ArrayLike, "M n_phi_g"],
+        u_lag: Float[ArrayLike, " M"],
+    ) -> Float[Array, " M"]:
+        """`f~(phi_f) + g~(phi_g) u(k-d)` for regressors built by `make_regressors`.
+
+        **Arguments:**
+
+        - `phi_f`, `phi_g`, `u_lag`: as returned by `make_regressors` (physical units).
+
+        **Returns:**
+
+        One-step-ahead predictions of `y(k)`, eq (43).
+        """
+        return self.f_value(phi_f) + self.g_value(phi_g) * jnp.asarray(u_lag)
+
+    def predict_one_step(
+        self, y: Float[ArrayLike, " N"], u: Float[ArrayLike, " N"]
+    ) -> Float[Array, " N-max_lag"]:
+        """One-step-ahead prediction over a whole record, eq (43).
+
+        **Arguments:**
+
+        - `y`: measured output record, physical units.
+        - `u`: input record of the same length.
+
+        **Returns:**
+
+        `yhat(k)` for `k = max_lag, ..., N-1`, aligned with the `target` of `make_regressors`.
+        """
+        phi_f, phi_g, u_lag, _ = make_regressors(y, u, self.structure)
+        return self.predict_from_regressors(phi_f, phi_g, u_lag)
+
+    def simulate(
+        self, y0_history: Float[ArrayLike, " max_lag"], u: Float[ArrayLike, " N"]
+    ) -> Float[Array, " N"]:
+        """Free-run (simulation, output-error) prediction: the model is fed its own outputs.
+
+        **Arguments:**
+
+        - `y0_history`: the first `max_lag` outputs `y(0), ..., y(max_lag-1)`.
+        - `u`: input record `u(0), ..., u(N-1)`, `N > max_lag`.
+
+        **Returns:**
+
+        `y(0..N-1)`: the given history followed by the simulated outputs.
+        """
+        s = self.structure
+        lag = s.max_lag
+        y0 = jnp.asarray(y0_history, dtype=float)
+        u = jnp.asarray(u, dtype=float)
+        if y0.shape != (lag,):
+            raise ValueError(f"y0_history must have shape ({lag},), got {y0.shape}")
+        if u.ndim != 1 or u.shape[0] <= lag:
+            raise ValueError(f"u must be 1-D with more than {lag} samples, got {u.shape}")
+        d = s.delay
+
+        def step(y_past, k):
+            # y_past[i] = y(k-1-i), i = 0..lag-1
+            def past_u(n_b):
+                idx = k - d - 1 - jnp.arange(n_b - 1)
+                return u[idx]
+
+            phi_f = jnp.concatenate([y_past[: s.n_af], past_u(s.n_bf)])
+            phi_g = jnp.concatenate([y_past[: s.n_ag], past_u(s.n_bg)])
+            y_k = self.f_value(phi_f) + self.g_value(phi_g) * u[k - d]
+            y_past = jnp.concatenate([y_k[None], y_past[:-1]])
+            return y_past, y_k
+
+        _, y_sim = jax.lax.scan(step, y0[::-1], jnp.arange(lag, u.shape[0]))
+        return jnp.concatenate([y0, y_sim])
+
+
+def make_regressors(
+    y: Float[ArrayLike, " N"], u: Float[ArrayLike, " N"], structure: NNIOLStructure
+) -> tuple[
+    Float[Array, "M n_phi_f"], Float[Array, "M n_phi_g"], Float[Array, " M"], Float[Array, " M"]
+]:
+    """Training arrays of eq (43) from 1-D records (NNSYSID convention, module docstring).
+
+    **Arguments:**
+
+    - `y`: output record `y(0..N-1)`, physical units.
+    - `u`: input record `u(0..N-1)`, same length.
+    - `structure`: the `NNIOLStructure`.
+
+    **Returns:**
+
+    `(phi_f, phi_g, u_lag, target)` for `k = max_lag, ..., N-1` (`M = N - max_lag` rows):
+    `phi_f[i] = [y(k-1..k-n_af), u(k-d-1..k-d-n_bf+1)]`, `phi_g[i]` likewise with
+    `n_ag, n_bg`, `u_lag[i] = u(k-d)` and `target[i] = y(k)`.
+    """
+    y = jnp.asarray(y, dtype=float)
+    u = jnp.asarray(u, dtype=float)
+    if y.ndim != 1 or u.shape != y.shape:
+        raise ValueError(f"y and u must be 1-D of equal length, got {y.shape} and {u.shape}")
+    lag = structure.max_lag
+    n = y.shape[0]
+    if n <= lag:
+        raise ValueError(f"need more than max_lag={lag} samples, got {n}")
+    d = structure.delay
+    k = jnp.arange(lag, n)
+
+    def lagged(x, first, count):
+        # column j holds x(k - first - j), j = 0..count-1
+        return x[k[:, None] - first - jnp.arange(count)[None, :]]
+
+    def phi(n_a, n_b):
+        return jnp.concatenate([lagged(y, 1, n_a), lagged(u, d + 1, n_b - 1)], axis=1)
+
+    return phi(structure.n_af, structure.n_bf), phi(structure.n_ag, structure.n_bg), u[k - d], y[k]
+
+
+def nniol_residuals(
+    model: NNIOLModel,
+    data: tuple[Float[Array, "M n_phi_f"], Float[Array, "M n_phi_g"], Float[Array, " M"], Float[Array, " M"]],
+) -> Float[Array, " M"]:
+    """Training residuals `(y(k) - yhat(k)) / y_std` in scaled units (target minus prediction).
+
+    This is the `fn(params, args)` handed to `avss_jax.lm.levenberg_marquardt`; the LM cost is
+    then `0.5 * mean(r**2)` in scaled units, NNSYSID's criterion.
+
+    **Arguments:**
+
+    - `model`: the `NNIOLModel`.
+    - `data`: `(phi_f, phi_g, u_lag, target)` from `make_regressors`.
+
+    **Returns:**
+
+    The residual vector, length `M`.
+    """
+    phi_f, phi_g, u_lag, target = data
+    sc = model.scaling
+    # Work in scaled units directly (not via f_value) so the residual is O(1) and the
+    # Jacobian is well conditioned.
+    f_s = jax.vmap(lambda p: model.f(model._scale_phi(p, model.structure.n_af)))(phi_f)
+    g_s = jax.vmap(lambda p: model.g(model._scale_phi(p, model.structure.n_ag)))(phi_g)
+    y_s = (target - sc.y_mean) / sc.y_std
+    return y_s - (f_s + g_s * u_lag / sc.u_std)
+
+
+def nniol_filter_spec(model: NNIOLModel):
+    """Filter spec marking the weights of `f` and `g` trainable and the `Scaling` frozen.
+
+    **Arguments:**
+
+    - `model`: an `NNIOLModel` (only its tree structure is used).
+
+    **Returns:**
+
+    A PyTree of bools with the structure of `model`, for `eqx.partition`.
+    """
+    spec = jax.tree_util.tree_map(lambda _: False, model)
+    return eqx.tree_at(
+        lambda m: (m.f, m.g),
+        spec,
+        replace=(
+            jax.tree_util.tree_map(eqx.is_inexact_array, model.f),
+            jax.tree_util.tree_map(eqx.is_inexact_array, model.g),
+        ),
+    )
+
+
+def fit_nniol(
+    y: Float[ArrayLike, " N"],
+    u: Float[ArrayLike, " N"],
+    structure: NNIOLStructure | None = None,
+    *,
+    key: PRNGKeyArray,
+    n_restarts: int = 1,
+    max_iter: int = 500,
+    **lm_kwargs,
+) -> tuple[NNIOLModel, RestartsResult]:
+    """Identify an NNIOL model from records by Levenberg-Marquardt (Table 3: 500 iterations).
+
+    Scales the data (`Scaling.from_data`), builds the regressors, and runs
+    `avss_jax.lm.train_restarts` over `n_restarts` seeded initialisations.
+
+    **Arguments:**
+
+    - `y`, `u`: training records (physical units), Table 3: 5000 samples at `T_s = 1 ms`.
+    - `structure`: the `NNIOLStructure` (Table 3 by default).
+    - `key`: PRNG key for the initial weights.
+    - `n_restarts`: number of random initialisations; the lowest final cost wins.
+    - `max_iter`: LM iterations (Table 3: 500).
+    - `lm_kwargs`: passed on to `avss_jax.lm.levenberg_marquardt`.
+
+    **Returns:**
+
+    `(model, result)`: the trained `NNIOLModel` and the `avss_jax.lm.RestartsResult`.
+    """
+    structure = NNIOLStructure() if structure is None else structure
+    scaling = Scaling.from_data(y, u)
+    data = make_regressors(y, u, structure)
+    skeleton = NNIOLModel.init(structure, scaling, key=jr.PRNGKey(0))
+
+    def init_fn(k):
+        return NNIOLModel.init(structure, scaling, key=k)
+
+    result = train_restarts(
+        key,
+        n_restarts,
+        init_fn,
+        nniol_residuals,
+        data,
+        filter_spec=nniol_filter_spec(skeleton),
+        max_iter=max_iter,
+        **lm_kwargs,
+    )
+    return result.best.params, result

@@ -1,0 +1,120 @@
+"""Plant parameters of the servo-hydraulic quarter car (Table 1 of Pedro & Dahunsi 2011).
+
+Every numeric field is a JAX array, so a sweep over any of them is traced, not recompiled
+(a Python float on an `eqx.Module` would be a compile-time constant).
+
+Beyond Table 1 there are explicit fields for what the paper leaves implicit (MODEL-NOTES 3, 4):
+
+- `Kv` — valve gain in eq (4): `dx6/dt = (sat(Kv u) - x6) / tau`. The paper has none, so the
+  default is `Kv = 1` and `u` is the spool-position command in metres.
+- `u_max` — the input limit, `|u| <= u_max`, and the normaliser of `u` in J (eq (17)). Default
+  `1e-3` (1 mm of spool), the paper's "10 V" full scale: MODEL-NOTES 3 measured that `u = 1e-3`
+  already drives the pressure to the supply limit, so a larger opening buys no force, only flow.
+  We measured FBL and PID at 1e-3, 2e-3, 3e-3 and 5e-3 under the bump (README): above 1e-3 the
+  exact FBL is driven past the supply pressure by the bump and loses the travel limit more
+  often, and the PID limit-cycles at the rail.
+- `x6_max` — the valve (spool travel) limit: the spool command `Kv u` is clipped to `±x6_max`
+  before the first-order valve lag, so `|x6| <= x6_max` for all time. Default `1e-3` m.
+- `eps_v`, `eps_x6`, `eps_p` — smoothing scales for the non-smooth terms (MODEL-NOTES 4). Zero
+  means the exact terms as printed; see `avss_jax.plant` for the smooth forms. Defaults are zero
+  (exact); `PlantParams.smoothed()` gives the documented smooth defaults used for Lie derivatives
+  and gradients.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+# Smoothing scales used by `PlantParams.smoothed()` (MODEL-NOTES 4). Chosen small against the
+# signals they smooth: 1 mm/s of strut velocity (the bump drives ~0.5 m/s), 1 micrometre of spool
+# (the valve range is 5 mm), 1 kPa of valve pressure drop (Ps is 10.3 MPa).
+SMOOTH_EPS_V = 1e-3
+SMOOTH_EPS_X6 = 1e-6
+SMOOTH_EPS_P = 1e3
+
+
+def _f(x) -> Array:
+    return jnp.asarray(x, dtype=float)
+
+
+class PlantParams(eqx.Module):
+    """Parameters of eqs (1)-(16), Table 1 defaults.
+
+    Field names follow Table 1: `ms, mu, ks_lin, ks_nl, kt, bs_lin, bs_nl, bs_sym, alpha, beta,
+    gamma, A, Ps, tau`, plus `Kv, u_max, x6_max, eps_v, eps_x6, eps_p` (module docstring).
+
+    The sign convention is the consistent one of MODEL-NOTES 1 (Fialho & Balas 2002): the body
+    gets `+A x5`, the wheel `-A x5`. Under it a positive `u` makes the travel `y = x2 - x1`
+    negative (the strut extends).
+    """
+
+    ms: Float[Array, ""] = eqx.field(converter=_f, default=290.0)
+    mu: Float[Array, ""] = eqx.field(converter=_f, default=40.0)
+    ks_lin: Float[Array, ""] = eqx.field(converter=_f, default=2.35e4)
+    ks_nl: Float[Array, ""] = eqx.field(converter=_f, default=2.35e6)
+    kt: Float[Array, ""] = eqx.field(converter=_f, default=1.9e5)
+    bs_lin: Float[Array, ""] = eqx.field(converter=_f, default=700.0)
+    bs_nl: Float[Array, ""] = eqx.field(converter=_f, default=400.0)
+    bs_sym: Float[Array, ""] = eqx.field(converter=_f, default=400.0)
+    alpha: Float[Array, ""] = eqx.field(converter=_f, default=4.515e13)
+    beta: Float[Array, ""] = eqx.field(converter=_f, default=1.0)
+    gamma: Float[Array, ""] = eqx.field(converter=_f, default=1.545e9)
+    A: Float[Array, ""] = eqx.field(converter=_f, default=3.35e-4)
+    Ps: Float[Array, ""] = eqx.field(converter=_f, default=10_342_500.0)
+    tau: Float[Array, ""] = eqx.field(converter=_f, default=3.33e-2)
+    Kv: Float[Array, ""] = eqx.field(converter=_f, default=1.0)
+    u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
+    x6_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
+    eps_v: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
+    eps_x6: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
+    eps_p: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
+
+    def __check_init__(self):
+        check_positive(self, POSITIVE_FIELDS)
+        check_nonnegative(self, NONNEGATIVE_FIELDS)
+
+    def smoothed(
+        self, eps_v: float = SMOOTH_EPS_V, eps_x6: float = SMOOTH_EPS_X6, eps_p: float = SMOOTH_EPS_P
+    ) -> PlantParams:
+        """The same plant with the smooth terms of MODEL-NOTES 4 (defaults in this module)."""
+        return dataclasses.replace(self, eps_v=eps_v, eps_x6=eps_x6, eps_p=eps_p)
+
+    def exact(self) -> PlantParams:
+        """The same plant with the exact, non-smooth terms as printed (eps = 0)."""
+        return dataclasses.replace(self, eps_v=0.0, eps_x6=0.0, eps_p=0.0)
+
+
+POSITIVE_FIELDS = ("ms", "mu", "kt", "alpha", "gamma", "A", "Ps", "tau", "Kv", "u_max", "x6_max")
+NONNEGATIVE_FIELDS = ("ks_lin", "ks_nl", "bs_lin", "bs_nl", "bs_sym", "beta", "eps_v", "eps_x6", "eps_p")
+
+
+def check_positive(module: eqx.Module, names) -> None:
+    """Raise `ValueError` naming the field if a concrete field is not finite and > 0.
+
+    Traced values (inside jit/vmap) are skipped: validation happens where values are concrete.
+    """
+    _check(module, names, lambda v: v > 0, "must be finite and > 0")
+
+
+def check_nonnegative(module: eqx.Module, names) -> None:
+    """Raise `ValueError` naming the field if a concrete field is not finite and >= 0."""
+    _check(module, names, lambda v: v >= 0, "must be finite and >= 0")
+
+
+def _check(module, names, ok, what):
+    import numpy as np
+
+    for name in names:
+        value = getattr(module, name)
+        try:
+            arr = np.asarray(value)
+        except Exception:  # a tracer: checked when concrete
+            continue
+        if arr.dtype == object:
+            continue
+        if not (np.all(np.isfinite(arr)) and np.all(ok(arr))):
+            raise ValueError(f"{type(module).__name__}.{name} {what}, got {arr.tolist()}")

@@ -1,0 +1,166 @@
+"""The 6-state servo-hydraulic quarter car, eqs (1)-(16), as a pure JAX vector field.
+
+State `x = [x1, x2, x3, x4, x5, x6]`: body and wheel displacement (m), body and wheel velocity
+(m/s), actuator pressure drop (Pa), spool displacement (m). Output `y = h(x) = x2 - x1`, eq (7).
+
+Choices made on purpose (see MODEL-NOTES):
+
+1. **Sign.** The paper prints `-A x5` on the body and `+A x5` on the wheel; together with eq (3)
+   that is positive feedback (an eigenvalue at +363 rad/s). We use the consistent sign of the
+   source model (Fialho & Balas 2002): `+A x5` on the body, `-A x5` on the wheel, eq (3) as printed.
+2. **Phi** is the orifice-law product `sgn(Ps - sgn(x6) x5) * sqrt(|Ps - sgn(x6) x5|)`, not the
+   printed sum `phi1 + phi2`.
+3. **Valve.** eq (4) becomes `dx6/dt = (clip(Kv u, ±x6_max) - x6) / tau` (`PlantParams`).
+4. **Smoothing.** With `eps_v, eps_x6, eps_p > 0` the non-smooth terms are replaced by
+   - `|v|`            -> `sqrt(v^2 + eps_v^2) - eps_v`,
+   - `sgn(v) sqrt|v|` -> `v / (v^2 + eps_v^2)^(1/4)`,
+   - `sgn(x6)`        -> `tanh(x6 / eps_x6)`,
+   - `sgn(z) sqrt|z|` in Phi -> `z / (z^2 + eps_p^2)^(1/4)`,
+   which are C-infinity and tend to the exact terms as eps -> 0. With eps = 0 the exact terms are
+   used, and their derivatives at the kinks are made finite with the "double where" trick so
+   that gradients never become NaN.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from .params import PlantParams
+
+__all__ = [
+    "smooth_abs",
+    "signed_sqrt",
+    "smooth_sign",
+    "spool_command",
+    "vector_field",
+    "drift",
+    "input_vector",
+    "travel",
+    "outputs",
+    "linearise",
+]
+
+
+def smooth_abs(v: Array, eps: Array) -> Array:
+    """`|v|` for eps = 0, else `sqrt(v^2 + eps^2) - eps`."""
+    s = v * v + eps * eps
+    safe = jnp.where(s > 0, s, 1.0)
+    return jnp.where(s > 0, jnp.sqrt(safe), 0.0) - eps
+
+
+def signed_sqrt(v: Array, eps: Array) -> Array:
+    """`sgn(v) sqrt(|v|)` for eps = 0, else `v / (v^2 + eps^2)^(1/4)`."""
+    s = v * v + eps * eps
+    safe = jnp.where(s > 0, s, 1.0)
+    return jnp.where(s > 0, v / safe**0.25, 0.0)
+
+
+def smooth_sign(v: Array, eps: Array) -> Array:
+    """`sgn(v)` for eps = 0, else `tanh(v / eps)`."""
+    safe = jnp.where(eps > 0, eps, 1.0)
+    return jnp.where(eps > 0, jnp.tanh(v / safe), jnp.sign(v))
+
+
+def spool_command(u: ArrayLike, p: PlantParams) -> Array:
+    """The valve's commanded spool position `clip(Kv u, ±x6_max)` (eq (4) with a valve gain)."""
+    return jnp.clip(p.Kv * u, -p.x6_max, p.x6_max)
+
+
+def _forces(x: Array, p: PlantParams):
+    """Suspension spring + damper force on the body (N), and the actuator force `A x5`."""
+    x1, x2, x3, x4, x5, _ = x
+    d = x2 - x1
+    v = x4 - x3
+    spring = p.ks_lin * d + p.ks_nl * d**3
+    damper = p.bs_lin * v - p.bs_sym * smooth_abs(v, p.eps_v) + p.bs_nl * signed_sqrt(v, p.eps_v)
+    return spring + damper, p.A * x5
+
+
+def drift(x: Float[Array, " 6"], p: PlantParams) -> Float[Array, " 6"]:
+    """`f(x)` of eqs (8), (11)-(16), consistent sign, no road, no input."""
+    _, x2, x3, x4, x5, x6 = x
+    susp, act = _forces(x, p)
+    z = p.Ps - smooth_sign(x6, p.eps_x6) * x5
+    phi = signed_sqrt(z, p.eps_p)
+    return jnp.stack(
+        [
+            x3,
+            x4,
+            (susp + act) / p.ms,
+            (-susp - act - p.kt * x2) / p.mu,
+            p.gamma * phi * x6 - p.beta * x5 - p.alpha * p.A * (x3 - x4),
+            -x6 / p.tau,
+        ]
+    )
+
+
+def input_vector(p: PlantParams) -> Float[Array, " 6"]:
+    """`g(x)` of eq (9) times the valve gain: `[0, 0, 0, 0, 0, Kv / tau]` (unsaturated)."""
+    z = jnp.zeros((), dtype=p.tau.dtype)
+    return jnp.stack([z, z, z, z, z, p.Kv / p.tau])
+
+
+def vector_field(
+    t: ArrayLike, x: Float[Array, " 6"], args: tuple
+) -> Float[Array, " 6"]:
+    """`dx/dt = f(x) + g(x) u + p(w)`, eq (6), in the diffrax `f(t, y, args)` form.
+
+    **Arguments:**
+
+    - `t`: time (s); the road is evaluated at `t` itself, so sub-steps see the exact road.
+    - `x`: the state.
+    - `args`: `(params, road, u)`, with `u` held constant over the call (zero-order hold).
+
+    **Returns:** the state derivative. The input enters saturated by `spool_command`.
+    """
+    p, road, u = args
+    dx = drift(x, p)
+    w = road(t)
+    valve = spool_command(u, p) / p.tau
+    wheel = p.kt * w / p.mu  # eq (10)
+    return dx.at[5].add(valve).at[3].add(wheel)
+
+
+def travel(x: Float[Array, "... 6"]) -> Float[Array, "..."]:
+    """Suspension travel `y = x2 - x1`, eq (7)."""
+    return x[..., 1] - x[..., 0]
+
+
+def outputs(
+    x: Float[Array, "n 6"], w: Float[Array, " n"], p: PlantParams
+) -> dict[str, Float[Array, " n"]]:
+    """The signals users measure, for a trajectory `x` under road `w`.
+
+    **Returns:** a dict with
+    - `travel` (m), `y = x2 - x1`;
+    - `body_acc` (m/s^2), sprung-mass acceleration `dx3/dt` (ride comfort);
+    - `tyre_deflection` (m), `x2 - w`;
+    - `tyre_load` (N), dynamic tyre force `kt (x2 - w)` (positive = compressed beyond static);
+    - `tyre_load_ratio`, `|kt (x2 - w)| / ((ms + mu) g)` against the static load (road holding);
+    - `actuator_force` (N), `A x5` on the body.
+    """
+    susp, act = _forces(x.T, p)
+    defl = x[:, 1] - w
+    static = (p.ms + p.mu) * 9.81
+    return {
+        "travel": travel(x),
+        "body_acc": (susp + act) / p.ms,
+        "tyre_deflection": defl,
+        "tyre_load": -p.kt * defl,
+        "tyre_load_ratio": jnp.abs(p.kt * defl) / static,
+        "actuator_force": act,
+    }
+
+
+def linearise(p: PlantParams, x0: Float[Array, " 6"] | None = None) -> Float[Array, "6 6"]:
+    """Jacobian `df/dx` at `x0` (default the origin), by autodiff of `drift`.
+
+    Use the smooth plant (`p.smoothed()` with a small `eps_v`) or `bs_nl = bs_sym = 0` to get the
+    linear spring and damper: at zero relative velocity the exact `sqrt|v|` term has an infinite
+    slope.
+    """
+    import jax
+
+    x0 = jnp.zeros(6) if x0 is None else x0
+    return jax.jacfwd(drift)(x0, p)

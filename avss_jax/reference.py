@@ -1,0 +1,70 @@
+"""Reference signals (desired suspension travel) and the smoothing prefilter.
+
+The paper tracks a "desired suspension travel" with "transition points" but never gives it
+(MODEL-NOTES 7). Our default is a step sequence that brackets the eq (5) bump (1.25-1.5 s):
+0 -> +2 cm at 0.5 s, -> -2 cm at 2.5 s, -> 0 at 4.0 s. Rise time, overshoot and steady-state error
+are measured on its steps. Exact FBL needs the reference's derivatives up to the 4th, eq (41), so
+state-feedback controllers pass the steps through `Prefilter`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from .params import _f
+
+DEFAULT_STEP_TIMES = (0.5, 2.5, 4.0)
+DEFAULT_STEP_LEVELS = (0.02, -0.02, 0.0)
+
+
+class StepSequence(eqx.Module):
+    """Piecewise-constant reference: `r(t) = levels[i]` for `times[i] <= t < times[i+1]`, 0 before
+    `times[0]`. Times must be increasing."""
+
+    times: Float[Array, " k"] = eqx.field(converter=_f, default=DEFAULT_STEP_TIMES)
+    levels: Float[Array, " k"] = eqx.field(converter=_f, default=DEFAULT_STEP_LEVELS)
+
+    def __call__(self, t: ArrayLike) -> Float[Array, ""]:
+        idx = jnp.sum(jnp.asarray(t) >= self.times - 1e-12)
+        padded = jnp.concatenate([jnp.zeros(1, self.levels.dtype), self.levels])
+        return padded[idx]
+
+
+def char_poly(poles: Float[Array, " n"] | jax.Array) -> Float[Array, " n"]:
+    """Coefficients `[a_{n-1}, ..., a_0]` of `prod (s - p_i)` (monic; eq (37)), real part.
+
+    Poles may be complex (conjugate pairs give real coefficients).
+    """
+    c = jnp.ones((1,), dtype=jnp.result_type(poles, jnp.complex64))
+    for i in range(poles.shape[0]):
+        c = jnp.concatenate([c, jnp.zeros(1, c.dtype)]) - poles[i] * jnp.concatenate(
+            [jnp.zeros(1, c.dtype), c]
+        )
+    return jnp.real(c[1:])
+
+
+class Prefilter(eqx.Module):
+    """A 4th-order critically damped prefilter `(p / (s + p))^4` giving `r_f, r_f', ..., r_f''''`.
+
+    Discretised exactly for a zero-order-hold input (steps at sample instants are held exactly).
+    The state is `[r_f, r_f', r_f'', r_f''']` in controllable canonical form.
+    """
+
+    pole: Float[Array, ""] = eqx.field(converter=_f, default=60.0)
+
+    def matrices(self, Ts: float):
+        a = char_poly(-self.pole * jnp.ones(4))  # [a3, a2, a1, a0]
+        A = jnp.zeros((4, 4)).at[0, 1].set(1).at[1, 2].set(1).at[2, 3].set(1)
+        A = A.at[3].set(-a[::-1])
+        B = jnp.zeros(4).at[3].set(a[3])
+        # Exact ZOH discretisation via the augmented exponential.
+        M = jnp.zeros((5, 5)).at[:4, :4].set(A).at[:4, 4].set(B)
+        E = jax.scipy.linalg.expm(M * Ts)
+        return A, B, E[:4, :4], E[:4, 4]
+
+    def derivatives(self, z: Float[Array, " 4"], r: Float[Array, ""], A, B) -> Float[Array, " 5"]:
+        """`[r_f, r_f', r_f'', r_f''', r_f'''']` at state `z` with input `r`."""
+        return jnp.concatenate([z, (A @ z + B * r)[3:]])

@@ -1,0 +1,125 @@
+"""Road profiles `w(t)` (m) as PyTrees, evaluated at any `t` so that solver sub-steps see the
+exact road. All numeric fields are arrays, so sweeps over them are traced.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
+
+from .params import _f, check_nonnegative, check_positive
+
+__all__ = ["AbstractRoad", "Flat", "Bump", "Step", "Sine", "ISO8608", "ISO8608_CLASSES"]
+
+
+class AbstractRoad(eqx.Module):
+    """A road profile: `road(t) -> w(t)` in metres."""
+
+    @abc.abstractmethod
+    def __call__(self, t: ArrayLike) -> Float[Array, ""]: ...
+
+
+class Flat(AbstractRoad):
+    """No disturbance, `w = 0`."""
+
+    def __call__(self, t):
+        return jnp.zeros_like(jnp.asarray(t, dtype=float))
+
+
+class Bump(AbstractRoad):
+    """The eq (5) bump, generalised to one period.
+
+    `w(t) = a/2 (1 - cos(2 pi V (t - t_start) / lam))` for `t_start <= t <= t_start + lam/V`,
+    zero otherwise. The paper prints the window 1.25-1.5 s with the cosine of `2 pi V t / lam`:
+    that window is exactly one period `lam / V` only at V = 30 m/s, lam = 7.5 m, where the two
+    forms are identical (`2 pi V 1.25 / lam = 10 pi`). At other speeds the printed form would cut
+    the cosine mid-period and put a step in the road; the generalised form keeps one clean bump.
+    """
+
+    a: Float[Array, ""] = eqx.field(converter=_f, default=0.11)
+    V: Float[Array, ""] = eqx.field(converter=_f, default=30.0)
+    lam: Float[Array, ""] = eqx.field(converter=_f, default=7.5)
+    t_start: Float[Array, ""] = eqx.field(converter=_f, default=1.25)
+
+    def __check_init__(self):
+        check_positive(self, ("V", "lam"))
+        check_nonnegative(self, ("t_start",))
+
+    def __call__(self, t):
+        s = t - self.t_start
+        inside = (s >= 0) & (s <= self.lam / self.V)
+        return jnp.where(inside, 0.5 * self.a * (1 - jnp.cos(2 * jnp.pi * self.V * s / self.lam)), 0.0)
+
+
+class Step(AbstractRoad):
+    """A kerb: `w = height` for `t >= t_start`."""
+
+    height: Float[Array, ""] = eqx.field(converter=_f, default=0.02)
+    t_start: Float[Array, ""] = eqx.field(converter=_f, default=1.0)
+
+    def __call__(self, t):
+        return jnp.where(t >= self.t_start, self.height, 0.0)
+
+
+class Sine(AbstractRoad):
+    """A sinusoidal road `w = amplitude sin(2 pi freq (t - t_start))` for `t >= t_start`."""
+
+    amplitude: Float[Array, ""] = eqx.field(converter=_f, default=0.01)
+    freq: Float[Array, ""] = eqx.field(converter=_f, default=1.5)
+    t_start: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
+
+    def __check_init__(self):
+        check_positive(self, ("freq",))
+
+    def __call__(self, t):
+        s = t - self.t_start
+        return jnp.where(s >= 0, self.amplitude * jnp.sin(2 * jnp.pi * self.freq * s), 0.0)
+
+
+# ISO 8608 displacement PSD at n0 = 0.1 cycle/m, geometric mean of each class (m^3).
+ISO8608_CLASSES = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
+
+
+class ISO8608(AbstractRoad):
+    """A random road of ISO 8608 class A-H at speed V, as a closed-form sum of sinusoids.
+
+    `w(t) = sum_i sqrt(2 Gd(n_i) dn) cos(2 pi n_i V t + phi_i)`, with
+    `Gd(n) = Gd0 (n / 0.1)^-2` on `n_terms` spatial frequencies spaced evenly between `n_min` and
+    `n_max` (cycle/m), and phases `phi_i` drawn uniformly from the seed. Use `ISO8608.make`.
+    The profile is faded in linearly over `t_fade` seconds so that the car, which starts at rest
+    at w = 0, does not see a step at t = 0.
+    """
+
+    Gd0: Float[Array, ""]
+    V: Float[Array, ""]
+    n: Float[Array, " k"]
+    phase: Float[Array, " k"]
+    t_fade: Float[Array, ""] = eqx.field(converter=_f, default=0.5)
+
+    @classmethod
+    def make(
+        cls,
+        road_class: str = "C",
+        V: float = 30.0,
+        *,
+        key: PRNGKeyArray,
+        n_terms: int = 200,
+        n_min: float = 0.011,
+        n_max: float = 2.83,
+    ) -> ISO8608:
+        if road_class not in ISO8608_CLASSES:
+            raise ValueError(f"road class must be one of A-H, got {road_class!r}")
+        n = jnp.linspace(n_min, n_max, n_terms)
+        phase = jax.random.uniform(key, (n_terms,), maxval=2 * np.pi)
+        return cls(jnp.asarray(ISO8608_CLASSES[road_class]), jnp.asarray(V, dtype=float), n, phase)
+
+    def __call__(self, t):
+        dn = self.n[1] - self.n[0]
+        amp = jnp.sqrt(2 * self.Gd0 * (self.n / 0.1) ** -2 * dn)
+        fade = jnp.clip(t / jnp.maximum(self.t_fade, 1e-12), 0.0, 1.0)
+        return fade * jnp.sum(amp * jnp.cos(2 * jnp.pi * self.n * self.V * t + self.phase))

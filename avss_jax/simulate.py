@@ -1,0 +1,239 @@
+"""The sampled closed loop: controller at `Ts` with zero-order hold, plant integrated by diffrax.
+
+The whole 5 s loop is one `lax.scan` over samples. Inside a sample the input is constant, and the
+plant is advanced either by `n_sub` fixed steps of a diffrax solver (`solver.step` called
+directly inside the scan: no per-interval `diffeqsolve` overhead) or, with `adaptive=True`, by one
+`diffeqsolve` per sample with a PID step-size controller (for stiff or accuracy-critical runs).
+
+Failures are values, never exceptions, so a batch under `vmap` is never aborted: see `Status`.
+After the first failure the state is frozen at its last finite value and `u = 0`.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from .controllers import AbstractController, Measurement
+from .params import PlantParams, _f
+from .plant import travel, vector_field
+from .reference import StepSequence
+from .roads import AbstractRoad
+
+
+class Status(enum.IntEnum):
+    """Per-run status codes (first failure wins)."""
+
+    OK = 0
+    NONFINITE = 1  # the plant state became NaN/inf
+    SOLVER_FAILURE = 2  # the adaptive solver did not reach the end of a sample
+    TRAVEL_LIMIT = 3  # |y| exceeded `travel_limit`
+    CONTROLLER_FAILURE = 4  # the controller returned a non-finite input (e.g. singular FBL)
+
+
+STATUS_NAMES = {s.value: s.name.lower() for s in Status}
+
+class RK4(diffrax.AbstractERK):
+    """The classic 4th-order Runge-Kutta method as a diffrax explicit RK tableau (fixed step
+    only: it has no error estimate). diffrax ships none."""
+
+    tableau = diffrax.ButcherTableau(
+        c=np.array([0.5, 0.5, 1.0]),
+        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+        b_error=np.zeros(4),
+        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+    )
+    interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        return 4
+
+
+SOLVERS = {
+    "euler": diffrax.Euler,
+    "heun": diffrax.Heun,
+    "midpoint": diffrax.Midpoint,
+    "ralston": diffrax.Ralston,
+    "rk4": RK4,
+    "tsit5": diffrax.Tsit5,
+    "dopri5": diffrax.Dopri5,
+    "dopri8": diffrax.Dopri8,
+    "kvaerno5": diffrax.Kvaerno5,
+}
+ADAPTIVE_ONLY = ("kvaerno5",)
+
+
+class Simulator(eqx.Module):
+    """Settings of a closed-loop run (the `[sim]` config section).
+
+    - `t_final` (s), `Ts` (s): horizon and controller sample time; `n_steps = round(t_final/Ts)`
+      samples at `t_k = k Ts`, `k = 0 .. n_steps - 1`. Static (they set array shapes).
+    - `solver`: a name in `SOLVERS`. Default `rk4` with `n_sub = 1` step per 1 ms sample,
+      chosen by measurement (README, `benchmarks/`): it is 4th order, stable for the 61 Hz
+      hydraulic mode at this step (|h lambda| = 0.39), and its travel error against a converged
+      adaptive solve is below 1e-6 m on the paper scenarios at the lowest cost per trajectory.
+    - `adaptive`, `rtol`, `atol`: use one adaptive `diffeqsolve` per sample instead.
+    - `travel_limit` (m): runs whose `|y|` exceeds it are flagged (traced; default 0.1 m, the
+      paper's 10 cm maximum suspension travel).
+    """
+
+    t_final: float = eqx.field(static=True, default=5.0)
+    Ts: float = eqx.field(static=True, default=1e-3)
+    solver: str = eqx.field(static=True, default="rk4")
+    n_sub: int = eqx.field(static=True, default=1)
+    adaptive: bool = eqx.field(static=True, default=False)
+    rtol: float = eqx.field(static=True, default=1e-8)
+    atol: float = eqx.field(static=True, default=1e-10)
+    max_steps: int = eqx.field(static=True, default=4096)
+    travel_limit: Float[Array, ""] = eqx.field(converter=_f, default=0.1)
+
+    def __check_init__(self):
+        if not (self.t_final > 0 and self.Ts > 0 and self.t_final >= self.Ts):
+            raise ValueError(f"sim: need t_final >= Ts > 0, got t_final={self.t_final}, Ts={self.Ts}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"sim.solver must be one of {sorted(SOLVERS)}, got {self.solver!r}")
+        if self.n_sub < 1:
+            raise ValueError(f"sim.n_sub must be >= 1, got {self.n_sub}")
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.t_final / self.Ts))
+
+    def times(self) -> Float[Array, " n"]:
+        return jnp.arange(self.n_steps) * self.Ts
+
+
+class Solution(eqx.Module):
+    """What `simulate` returns. Arrays are sampled at `t_k = k Ts` (before the step at `t_k`).
+
+    - `t` (n,), `x` (n, 6), `y` (n,), `u` (n,) (held over `[t_k, t_k+Ts)`), `w` (n,), `y_ref` (n,);
+    - `x_final` (6,): the state at `t_final`;
+    - `status`: a `Status` code; `k_fail`: the first failing sample (or n);
+    - `counters`: the controller's guard/saturation counts.
+    """
+
+    t: Float[Array, " n"]
+    x: Float[Array, "n 6"]
+    y: Float[Array, " n"]
+    u: Float[Array, " n"]
+    w: Float[Array, " n"]
+    y_ref: Float[Array, " n"]
+    x_final: Float[Array, " 6"]
+    status: Int[Array, ""]
+    k_fail: Int[Array, ""]
+    counters: dict
+
+
+def _advance(sim: Simulator, x, t0, args):
+    """Integrate the plant over one sample `[t0, t0 + Ts]` with the input held. Returns (x1, ok)."""
+    term = diffrax.ODETerm(vector_field)
+    solver = SOLVERS[sim.solver]()
+    t1 = t0 + sim.Ts
+    if sim.adaptive:
+        controller = diffrax.PIDController(rtol=sim.rtol, atol=sim.atol)
+        sol = diffrax.diffeqsolve(
+            term,
+            solver,
+            t0,
+            t1,
+            sim.Ts / sim.n_sub,
+            x,
+            args,
+            stepsize_controller=controller,
+            saveat=diffrax.SaveAt(t1=True),
+            max_steps=sim.max_steps,
+            throw=False,
+        )
+        return sol.ys[-1], sol.result == diffrax.RESULTS.successful
+    h = sim.Ts / sim.n_sub
+    state = solver.init(term, t0, t0 + h, x, args)
+
+    def body(i, carry):
+        x, state = carry
+        ta = t0 + i * h
+        x, _, _, state, _ = solver.step(term, ta, ta + h, x, args, state, made_jump=False)
+        return x, state
+
+    x, _ = jax.lax.fori_loop(0, sim.n_sub, body, (x, state))
+    return x, jnp.array(True)
+
+
+def simulate(
+    plant: PlantParams,
+    road: AbstractRoad,
+    controller: AbstractController,
+    reference: StepSequence,
+    sim: Simulator = Simulator(),
+    x0: Float[Array, " 6"] | None = None,
+) -> Solution:
+    """Run the sampled closed loop of eqs (6)-(16) under `road`, tracking `reference`.
+
+    Pure and traceable: wrap in `eqx.filter_jit`, `eqx.filter_vmap` or `jax.grad` freely (use the
+    jitted `simulate_jit` for repeated calls). Every numeric field of `plant`, `road`,
+    `controller`, `reference` and `sim.travel_limit` is traced.
+
+    **Arguments:**
+
+    - `plant`: the true plant (`PlantParams`; use `plant.smoothed()` for gradients).
+    - `road`: the disturbance `w(t)`.
+    - `controller`: any `AbstractController`.
+    - `reference`: the desired travel `y_ref(t)`.
+    - `sim`: horizon, sample time, solver.
+    - `x0`: initial state (default: at rest at the origin).
+
+    **Returns:** a `Solution`.
+    """
+    x0 = jnp.zeros(6) if x0 is None else jnp.asarray(x0, dtype=float)
+    cstate0 = controller.init(plant, sim.Ts)
+
+    def body(carry, k):
+        x, cstate, status, k_fail = carry
+        t = k * sim.Ts
+        y = travel(x)
+        w = road(t)
+        r = reference(t)
+        u, cstate_new = controller.step(cstate, t, Measurement(y=y, x=x, w=w), r)
+        alive = status == Status.OK
+        u_ok = jnp.isfinite(u)
+        u_applied = jnp.where(alive & u_ok, u, 0.0)
+        x_new, solver_ok = _advance(sim, x, t, (plant, road, u_applied))
+        finite = jnp.all(jnp.isfinite(x_new))
+        code = jnp.select(
+            [~u_ok, ~solver_ok, ~finite, jnp.abs(travel(x_new)) > sim.travel_limit],
+            [Status.CONTROLLER_FAILURE, Status.SOLVER_FAILURE, Status.NONFINITE, Status.TRAVEL_LIMIT],
+            Status.OK,
+        )
+        fail_now = alive & (code != Status.OK)
+        status_new = jnp.where(alive, code, status).astype(status.dtype)
+        k_fail = jnp.where(fail_now, k.astype(k_fail.dtype), k_fail)
+        # Freeze after the first failure; a non-finite state is never carried.
+        keep = alive & finite & solver_ok & u_ok
+        x_next = jnp.where(keep, x_new, x)
+        cstate_next = jax.tree.map(lambda a, b: jnp.where(alive, a, b), cstate_new, cstate)
+        return (x_next, cstate_next, status_new, k_fail), (x, y, u_applied, w, r)
+
+    n = sim.n_steps
+    carry0 = (x0, cstate0, jnp.asarray(Status.OK, dtype=jnp.int32), jnp.asarray(n, dtype=jnp.int32))
+    ks = jnp.arange(n)
+    (x_final, cfinal, status, k_fail), (xs, ys, us, ws, rs) = jax.lax.scan(body, carry0, ks)
+    return Solution(
+        t=ks * sim.Ts,
+        x=xs,
+        y=ys,
+        u=us,
+        w=ws,
+        y_ref=rs,
+        x_final=x_final,
+        status=status,
+        k_fail=k_fail,
+        counters=controller.counters(cfinal),
+    )
+
+
+simulate_jit = eqx.filter_jit(simulate)
