@@ -179,9 +179,7 @@ class RestartsResult(eqx.Module):
     all_results: LMResult
 
 
-def marq_lambda_update(
-    lam: Float[ArrayLike, ""], ratio: Float[ArrayLike, ""]
-) -> Float[Array, ""]:
+def marq_lambda_update(lam: Float[ArrayLike, ""], ratio: Float[ArrayLike, ""]) -> Float[Array, ""]:
     """`marq`'s damping rule: halve `lambda` if `ratio > 0.75`, double it if `ratio < 0.25`.
 
     **Arguments:**

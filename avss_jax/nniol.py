@@ -97,9 +97,7 @@ class NNIOLStructure(eqx.Module):
     @property
     def max_lag(self) -> int:
         """Oldest sample any regressor reaches back to; the first `max_lag` samples are dropped."""
-        return max(
-            self.n_af, self.n_ag, self.delay + self.n_bf - 1, self.delay + self.n_bg - 1
-        )
+        return max(self.n_af, self.n_ag, self.delay + self.n_bf - 1, self.delay + self.n_bg - 1)
 
     def to_dict(self) -> dict[str, int]:
         """The fields as a plain dict (for the JSON sidecar of `avss_jax.model_io`)."""
@@ -401,7 +399,9 @@ def make_regressors(
 
 def nniol_residuals(
     model: NNIOLModel,
-    data: tuple[Float[Array, "M n_phi_f"], Float[Array, "M n_phi_g"], Float[Array, " M"], Float[Array, " M"]],
+    data: tuple[
+        Float[Array, "M n_phi_f"], Float[Array, "M n_phi_g"], Float[Array, " M"], Float[Array, " M"]
+    ],
 ) -> Float[Array, " M"]:
     """Training residuals `(y(k) - yhat(k)) / y_std` in scaled units (target minus prediction).
 

@@ -78,7 +78,10 @@ class PlantParams(eqx.Module):
         check_nonnegative(self, NONNEGATIVE_FIELDS)
 
     def smoothed(
-        self, eps_v: float = SMOOTH_EPS_V, eps_x6: float = SMOOTH_EPS_X6, eps_p: float = SMOOTH_EPS_P
+        self,
+        eps_v: float = SMOOTH_EPS_V,
+        eps_x6: float = SMOOTH_EPS_X6,
+        eps_p: float = SMOOTH_EPS_P,
     ) -> PlantParams:
         """The same plant with the smooth terms of MODEL-NOTES 4 (defaults in this module)."""
         return dataclasses.replace(self, eps_v=eps_v, eps_x6=eps_x6, eps_p=eps_p)
@@ -89,7 +92,25 @@ class PlantParams(eqx.Module):
 
 
 POSITIVE_FIELDS = ("ms", "mu", "kt", "alpha", "gamma", "A", "Ps", "tau", "Kv", "u_max", "x6_max")
-NONNEGATIVE_FIELDS = ("ks_lin", "ks_nl", "bs_lin", "bs_nl", "bs_sym", "beta", "eps_v", "eps_x6", "eps_p")
+NONNEGATIVE_FIELDS = (
+    "ks_lin",
+    "ks_nl",
+    "bs_lin",
+    "bs_nl",
+    "bs_sym",
+    "beta",
+    "eps_v",
+    "eps_x6",
+    "eps_p",
+)
+
+
+class ParameterError(ValueError):
+    """A non-physical parameter value; `field` names the offending field."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
 
 
 def check_positive(module: eqx.Module, names) -> None:
@@ -117,4 +138,4 @@ def _check(module, names, ok, what):
         if arr.dtype == object:
             continue
         if not (np.all(np.isfinite(arr)) and np.all(ok(arr))):
-            raise ValueError(f"{type(module).__name__}.{name} {what}, got {arr.tolist()}")
+            raise ParameterError(name, f"{type(module).__name__}.{name} {what}, got {arr.tolist()}")

@@ -101,9 +101,7 @@ def input_vector(p: PlantParams) -> Float[Array, " 6"]:
     return jnp.stack([z, z, z, z, z, p.Kv / p.tau])
 
 
-def vector_field(
-    t: ArrayLike, x: Float[Array, " 6"], args: tuple
-) -> Float[Array, " 6"]:
+def vector_field(t: ArrayLike, x: Float[Array, " 6"], args: tuple) -> Float[Array, " 6"]:
     """`dx/dt = f(x) + g(x) u + p(w)`, eq (6), in the diffrax `f(t, y, args)` form.
 
     **Arguments:**
@@ -122,7 +120,7 @@ def vector_field(
     return dx.at[5].add(valve).at[3].add(wheel)
 
 
-def travel(x: Float[Array, "... 6"]) -> Float[Array, "..."]:
+def travel(x: Float[Array, "... 6"]) -> Float[Array, ...]:
     """Suspension travel `y = x2 - x1`, eq (7)."""
     return x[..., 1] - x[..., 0]
 

@@ -39,6 +39,7 @@ class Status(enum.IntEnum):
 
 STATUS_NAMES = {s.value: s.name.lower() for s in Status}
 
+
 class RK4(diffrax.AbstractERK):
     """The classic 4th-order Runge-Kutta method as a diffrax explicit RK tableau (fixed step
     only: it has no error estimate). diffrax ships none."""
@@ -95,7 +96,9 @@ class Simulator(eqx.Module):
 
     def __check_init__(self):
         if not (self.t_final > 0 and self.Ts > 0 and self.t_final >= self.Ts):
-            raise ValueError(f"sim: need t_final >= Ts > 0, got t_final={self.t_final}, Ts={self.Ts}")
+            raise ValueError(
+                f"sim: need t_final >= Ts > 0, got t_final={self.t_final}, Ts={self.Ts}"
+            )
         if self.solver not in SOLVERS:
             raise ValueError(f"sim.solver must be one of {sorted(SOLVERS)}, got {self.solver!r}")
         if self.n_sub < 1:
@@ -206,7 +209,12 @@ def simulate(
         finite = jnp.all(jnp.isfinite(x_new))
         code = jnp.select(
             [~u_ok, ~solver_ok, ~finite, jnp.abs(travel(x_new)) > sim.travel_limit],
-            [Status.CONTROLLER_FAILURE, Status.SOLVER_FAILURE, Status.NONFINITE, Status.TRAVEL_LIMIT],
+            [
+                Status.CONTROLLER_FAILURE,
+                Status.SOLVER_FAILURE,
+                Status.NONFINITE,
+                Status.TRAVEL_LIMIT,
+            ],
             Status.OK,
         )
         fail_now = alive & (code != Status.OK)

@@ -52,7 +52,7 @@ def relative_degree(x: Float[Array, " 6"], model: PlantParams, tol: float = 1e-1
     vals = []
     for _ in range(6):
         vals.append(float(jax.jvp(fn, (x,), (g,))[1]))
-        fn = (lambda prev: (lambda z: jax.jvp(prev, (z,), (f(z),))[1]))(fn)
+        fn = (lambda prev: lambda z: jax.jvp(prev, (z,), (f(z),))[1])(fn)
     scale = max(abs(v) for v in vals)
     for r, v in enumerate(vals, start=1):
         if abs(v) > tol * scale:
@@ -76,6 +76,10 @@ class FBL(AbstractController):
     returned as NaN, which the simulator reports as `controller_failure`.
 
     `feedforward_w`: feed the road height forward (it is not measurable on a car; off by default).
+
+    `soft`: smooth guards for gradient-based tuning (a hard clip has zero gradient where it acts):
+    `u = u_max tanh(u_raw / u_max)` and `|g| -> sqrt(g^2 + floor^2)`. Counts still use the hard
+    thresholds. Every tuned result is re-checked with `soft = False`.
     """
 
     model: PlantParams
@@ -86,6 +90,7 @@ class FBL(AbstractController):
     u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
     saturate: bool = eqx.field(static=True, default=True)
     feedforward_w: bool = eqx.field(static=True, default=False)
+    soft: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         check_nonnegative(self, ("g_floor",))
@@ -99,8 +104,16 @@ class FBL(AbstractController):
         A, B, Ad, Bd = self.prefilter.matrices(Ts)
         _, g0 = lie_derivatives(jnp.zeros(6), self.model)
         z = jnp.zeros(())
-        return {"z": jnp.zeros(4), "Ad": Ad, "Bd": Bd, "A": A, "B": B, "g0": g0,
-                "n_floor": z, "n_sat": z}
+        return {
+            "z": jnp.zeros(4),
+            "Ad": Ad,
+            "Bd": Bd,
+            "A": A,
+            "B": B,
+            "g0": g0,
+            "n_floor": z,
+            "n_sat": z,
+        }
 
     def step(self, state, t, measurement, reference):
         rd = self.prefilter.derivatives(state["z"], reference, state["A"], state["B"])
@@ -113,10 +126,16 @@ class FBL(AbstractController):
         floor = self.g_floor * jnp.abs(state["g0"])
         floored = jnp.abs(g) < floor
         sign = jnp.where(g >= 0, 1.0, -1.0)
-        g_used = jnp.where(floored, sign * floor, g)
+        if self.soft:
+            g_used = sign * jnp.sqrt(g * g + floor * floor)
+        else:
+            g_used = jnp.where(floored, sign * floor, g)
         safe = jnp.where(g_used == 0, 1.0, g_used)
         u_raw = jnp.where(g_used == 0, jnp.nan, (nu - L[4]) / safe)
-        if self.saturate:
+        if self.saturate and self.soft:
+            sat = jnp.abs(u_raw) > self.u_max
+            u = self.u_max * jnp.tanh(u_raw / self.u_max)
+        elif self.saturate:
             sat = jnp.abs(u_raw) > self.u_max
             u = jnp.clip(u_raw, -self.u_max, self.u_max)
         else:

@@ -1,0 +1,117 @@
+"""Performance metrics: the index J of eq (17), the Table 4 tracking metrics, comfort and road
+holding. Pure `jnp`, so they run inside `vmap` for sweeps and under `grad` for tuning.
+
+Conventions (stated once, used everywhere):
+
+- **J**, eq (17): `J = (1/t_f) sum_k Ts [((y_k - r_k)/y_max)^2 + (u_k/u_max)^2]` over the samples
+  `t_k = k Ts`, `t_f = n Ts`. The rectangle rule is exact for the held input `u` and is what
+  `trajectories.npz` lets anyone recompute.
+- **Per-step metrics** are measured on each step of the reference, in the window from that step to
+  the next one (or the end): rise time 10-90 % of the step, overshoot past the new level as % of
+  the step size, and steady-state error as % of the step size, from the mean of the last 10 % of
+  the window. The headline value is the worst step. A step that never reaches 90 % has an
+  infinite rise time.
+- **Requirements** (Section 3): rise time <= 0.1 s and overshoot <= 5 %.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .params import PlantParams, _f
+from .plant import outputs
+from .reference import StepSequence
+
+
+class MetricSettings(eqx.Module):
+    """The `[metrics]` config section: J's normalisers and the paper's requirements."""
+
+    y_max: Float[Array, ""] = eqx.field(converter=_f, default=0.1)
+    u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
+    rise_max: Float[Array, ""] = eqx.field(converter=_f, default=0.1)
+    overshoot_max: Float[Array, ""] = eqx.field(converter=_f, default=5.0)
+
+
+def performance_index(t, y, y_ref, u, y_max, u_max) -> Float[Array, ""]:
+    """J of eq (17) by the rectangle rule on the samples (module docstring)."""
+    del t
+    return jnp.mean(((y - y_ref) / y_max) ** 2 + (u / u_max) ** 2)
+
+
+def step_metrics(t, y, reference: StepSequence, t_final: float):
+    """Rise time (s), overshoot (%) and steady-state error (%) for each step of `reference`.
+
+    **Returns:** three arrays, one value per step (NaN for a step of zero size or outside the
+    horizon).
+    """
+    times = reference.times
+    levels = reference.levels
+    prev = jnp.concatenate([jnp.zeros(1, levels.dtype), levels[:-1]])
+    ends = jnp.concatenate([times[1:], jnp.full(1, t_final)])
+
+    def one(t0, t1, y0, y1):
+        size = y1 - y0
+        sgn = jnp.where(size >= 0, 1.0, -1.0)
+        mag = jnp.abs(size)
+        valid = (mag > 0) & (t0 < t_final)
+        win = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
+        prog = sgn * (y - y0) / jnp.where(mag > 0, mag, 1.0)  # 0 at start, 1 at the new level
+        big = jnp.inf
+        t10 = jnp.min(jnp.where(win & (prog >= 0.1), t, big))
+        t90 = jnp.min(jnp.where(win & (prog >= 0.9), t, big))
+        rise = t90 - jnp.where(jnp.isfinite(t10), t10, t0)
+        over = 100 * jnp.maximum(jnp.max(jnp.where(win, prog, -big)) - 1.0, 0.0)
+        tail = win & (t >= t1 - 0.1 * (t1 - t0))
+        mean_tail = jnp.sum(jnp.where(tail, y, 0.0)) / jnp.maximum(jnp.sum(tail), 1)
+        sse = 100 * jnp.abs(mean_tail - y1) / jnp.where(mag > 0, mag, 1.0)
+        nan = jnp.nan
+        return jnp.where(valid, rise, nan), jnp.where(valid, over, nan), jnp.where(valid, sse, nan)
+
+    import jax
+
+    return jax.vmap(one)(times, ends, prev, levels)
+
+
+def _nanmax(a):
+    return jnp.where(jnp.all(jnp.isnan(a)), jnp.nan, jnp.nanmax(a))
+
+
+def compute_metrics(
+    sol, plant: PlantParams, reference: StepSequence, settings: MetricSettings, t_final: float
+) -> dict[str, Array]:
+    """All metrics of one run (a `Solution`), as a flat dict of scalars (vmappable).
+
+    Keys: `J`, `rise_time_s`, `overshoot_pct`, `steady_state_error_pct` (worst step),
+    `control_peak_pct` (peak |u| as % of u_max), `control_rms`, `body_acc_rms`, `body_acc_peak`,
+    `travel_max`, `tyre_deflection_rms`, `tyre_load_ratio_peak`, `meets_rise`,
+    `meets_overshoot`, `meets_requirements`, `status`, and the controller counters.
+    """
+    out = outputs(sol.x, sol.w, plant)
+    rise, over, sse = step_metrics(sol.t, sol.y, reference, t_final)
+    rise_w, over_w, sse_w = _nanmax(rise), _nanmax(over), _nanmax(sse)
+    meets_rise = rise_w <= settings.rise_max
+    meets_over = over_w <= settings.overshoot_max
+    ok = sol.status == 0
+    m = {
+        "J": performance_index(sol.t, sol.y, sol.y_ref, sol.u, settings.y_max, settings.u_max),
+        "rise_time_s": rise_w,
+        "overshoot_pct": over_w,
+        "steady_state_error_pct": sse_w,
+        "control_peak_pct": 100 * jnp.max(jnp.abs(sol.u)) / settings.u_max,
+        "control_rms": jnp.sqrt(jnp.mean(sol.u**2)),
+        "body_acc_rms": jnp.sqrt(jnp.mean(out["body_acc"] ** 2)),
+        "body_acc_peak": jnp.max(jnp.abs(out["body_acc"])),
+        "travel_max": jnp.max(jnp.abs(sol.y)),
+        "tyre_deflection_rms": jnp.sqrt(jnp.mean(out["tyre_deflection"] ** 2)),
+        "tyre_load_ratio_peak": jnp.max(out["tyre_load_ratio"]),
+        "meets_rise": meets_rise & ok,
+        "meets_overshoot": meets_over & ok,
+        "meets_requirements": meets_rise & meets_over & ok,
+        "status": sol.status,
+        "k_fail": sol.k_fail,
+    }
+    for k in ("n_g_floor", "n_saturated"):
+        m[k] = jnp.asarray(sol.counters.get(k, 0))
+    return m
