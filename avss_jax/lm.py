@@ -352,9 +352,7 @@ def _step(problem: _Problem, state: LMState, config: _Config) -> LMState:
     )
 
 
-def _config_kwargs(
-    max_iter, weight_decay, cost_min, cost_tol, grad_tol, step_tol, lambda_max, cb, every
-):
+def _config_kwargs(max_iter, weight_decay, cost_min, cost_tol, grad_tol, step_tol, lambda_max, cb, every):
     return dict(
         max_iter=max_iter,
         weight_decay=weight_decay,
@@ -397,9 +395,7 @@ def lm_init(
     problem = _Problem(fn=fn, static=static, unravel=unravel, args=args)
     config = _make_config(
         theta,
-        **_config_kwargs(
-            max_iter, weight_decay, cost_min, cost_tol, grad_tol, step_tol, lambda_max, None, 1
-        ),
+        **_config_kwargs(max_iter, weight_decay, cost_min, cost_tol, grad_tol, step_tol, lambda_max, None, 1),
     )
     state = _init_state(problem, theta, lambda0, config)
 
@@ -441,9 +437,7 @@ def lm_step(
     problem = _Problem(fn=fn, static=static, unravel=unravel, args=args)
     config = _make_config(
         state.theta,
-        **_config_kwargs(
-            state.history.shape[0] - 1, weight_decay, 0.0, 0.0, 0.0, 0.0, jnp.inf, None, 1
-        ),
+        **_config_kwargs(state.history.shape[0] - 1, weight_decay, 0.0, 0.0, 0.0, 0.0, jnp.inf, None, 1),
     )
     return _step(problem, state, config)
 

@@ -300,6 +300,7 @@ class NNIOLModel(eqx.Module):
         """
         return self.f_value(phi_f) + self.g_value(phi_g) * jnp.asarray(u_lag)
 
+    @eqx.filter_jit
     def predict_one_step(
         self, y: Float[ArrayLike, " N"], u: Float[ArrayLike, " N"]
     ) -> Float[Array, " N-max_lag"]:
@@ -317,6 +318,7 @@ class NNIOLModel(eqx.Module):
         phi_f, phi_g, u_lag, _ = make_regressors(y, u, self.structure)
         return self.predict_from_regressors(phi_f, phi_g, u_lag)
 
+    @eqx.filter_jit
     def simulate(
         self, y0_history: Float[ArrayLike, " max_lag"], u: Float[ArrayLike, " N"]
     ) -> Float[Array, " N"]:
@@ -357,11 +359,10 @@ class NNIOLModel(eqx.Module):
         return jnp.concatenate([y0, y_sim])
 
 
+@eqx.filter_jit
 def make_regressors(
     y: Float[ArrayLike, " N"], u: Float[ArrayLike, " N"], structure: NNIOLStructure
-) -> tuple[
-    Float[Array, "M n_phi_f"], Float[Array, "M n_phi_g"], Float[Array, " M"], Float[Array, " M"]
-]:
+) -> tuple[Float[Array, "M n_phi_f"], Float[Array, "M n_phi_g"], Float[Array, " M"], Float[Array, " M"]]:
     """Training arrays of eq (43) from 1-D records (NNSYSID convention, module docstring).
 
     **Arguments:**
@@ -399,9 +400,7 @@ def make_regressors(
 
 def nniol_residuals(
     model: NNIOLModel,
-    data: tuple[
-        Float[Array, "M n_phi_f"], Float[Array, "M n_phi_g"], Float[Array, " M"], Float[Array, " M"]
-    ],
+    data: tuple[Float[Array, "M n_phi_f"], Float[Array, "M n_phi_g"], Float[Array, " M"], Float[Array, " M"]],
 ) -> Float[Array, " M"]:
     """Training residuals `(y(k) - yhat(k)) / y_std` in scaled units (target minus prediction).
 
