@@ -1,0 +1,261 @@
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import jax.random as jr  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import scipy.optimize  # noqa: E402
+from jax.flatten_util import ravel_pytree  # noqa: E402
+
+from avss_jax.lm import (  # noqa: E402
+    COST_MIN,
+    LAMBDA_MAX,
+    NONFINITE,
+    TOLERANCES,
+    levenberg_marquardt,
+    lm_init,
+    lm_step,
+    marq_lambda_update,
+    train_restarts,
+)
+from avss_jax.nniol import (  # noqa: E402
+    NNIOLModel,
+    NNIOLStructure,
+    Scaling,
+    make_regressors,
+    nniol_filter_spec,
+    nniol_residuals,
+)
+
+NOISE = 1e-5
+
+
+def _true_system(n=2000, seed=0):
+    """Seeded data from a hidden input-affine ARX system of the Table 3 orders (eq (43))."""
+    rng = np.random.default_rng(seed)
+    u = 1e-3 * rng.standard_normal(n)
+    y = np.zeros(n)
+    for k in range(2, n):
+        f = 1.6 * y[k - 1] - 0.7 * y[k - 2] + 0.5 * u[k - 2] + 1e-3 * np.tanh(100 * y[k - 1])
+        g = 3.0 + 100.0 * y[k - 1]
+        y[k] = f + g * u[k - 1] + NOISE * rng.standard_normal()
+    return y, u
+
+
+@pytest.fixture(scope="module")
+def problem():
+    s = NNIOLStructure()
+    y, u = _true_system()
+    scaling = Scaling.from_data(y, u)
+    data = make_regressors(y, u, s)
+    model0 = NNIOLModel.init(s, scaling, key=jr.PRNGKey(0))
+    spec = nniol_filter_spec(model0)
+    noise_floor = 0.5 * (NOISE / float(scaling.y_std)) ** 2
+    return dict(s=s, scaling=scaling, data=data, model0=model0, spec=spec, floor=noise_floor)
+
+
+@pytest.fixture(scope="module")
+def lm_result(problem):
+    return levenberg_marquardt(
+        nniol_residuals, problem["model0"], problem["data"], max_iter=300, filter_spec=problem["spec"]
+    )
+
+
+def _theta_fns(problem):
+    dynamic, static = eqx.partition(problem["model0"], problem["spec"])
+    theta0, unravel = ravel_pytree(dynamic)
+
+    def residual(theta):
+        return nniol_residuals(eqx.combine(unravel(theta), static), problem["data"])
+
+    return theta0, residual
+
+
+def test_matches_scipy_least_squares(problem, lm_result):
+    theta0, residual = _theta_fns(problem)
+    res = jax.jit(residual)
+    jac = jax.jit(jax.jacfwd(residual))
+    sol = scipy.optimize.least_squares(
+        lambda th: np.asarray(res(jnp.asarray(th))),
+        np.asarray(theta0),
+        jac=lambda th: np.asarray(jac(jnp.asarray(th))),
+        method="lm",
+        max_nfev=800,
+    )
+    n = problem["data"][3].shape[0]
+    scipy_cost = sol.cost / n  # scipy's cost is 0.5*sum(r^2); ours divides by N as marq does.
+    lm_cost = float(lm_result.cost)
+    assert abs(lm_cost - scipy_cost) <= 0.05 * scipy_cost, (lm_cost, scipy_cost)
+    # Both reach the noise floor of the hidden system (the model can represent it).
+    assert lm_cost < 1.2 * problem["floor"]
+    # The returned params reproduce the reported cost.
+    r = nniol_residuals(lm_result.params, problem["data"])
+    np.testing.assert_allclose(0.5 * jnp.mean(r**2), lm_cost, rtol=1e-10)
+
+
+def test_history_is_monotone_and_padded(lm_result):
+    hist = np.asarray(lm_result.history)
+    n = int(lm_result.n_iter)
+    assert hist.shape == (301,)
+    assert np.all(np.isfinite(hist[: n + 1]))
+    assert np.all(np.isnan(hist[n + 1 :]))
+    assert np.all(np.diff(hist[: n + 1]) <= 0)
+    assert hist[n] == float(lm_result.cost)
+
+
+def test_beats_gradient_descent(problem, lm_result):
+    theta0, residual = _theta_fns(problem)
+
+    def cost(theta):
+        return 0.5 * jnp.mean(residual(theta) ** 2)
+
+    grad = jax.grad(cost)
+
+    @jax.jit
+    def gd(theta):
+        def step(th, _):
+            return th - 0.2 * grad(th), None
+
+        return jax.lax.scan(step, theta, None, length=300)[0]
+
+    gd_cost = float(cost(gd(theta0)))
+    assert np.isfinite(gd_cost)
+    assert float(lm_result.cost) < 0.1 * gd_cost
+
+
+def test_restarts_pick_minimum(problem):
+    s, scaling = problem["s"], problem["scaling"]
+
+    def init_fn(key):
+        return NNIOLModel.init(s, scaling, key=key)
+
+    out = train_restarts(
+        jr.PRNGKey(3),
+        3,
+        init_fn,
+        nniol_residuals,
+        problem["data"],
+        max_iter=10,
+        filter_spec=problem["spec"],
+    )
+    costs = np.asarray(out.costs)
+    assert costs.shape == (3,)
+    assert len(np.unique(costs)) == 3  # different seeds, different runs
+    assert int(out.best_index) == int(np.argmin(costs))
+    assert float(out.best.cost) == costs.min()
+    r = nniol_residuals(out.best.params, problem["data"])
+    np.testing.assert_allclose(0.5 * jnp.mean(r**2), costs.min(), rtol=1e-10)
+
+
+def _multimodal(x, args):
+    # Several local minima in x; the global one is near x = -0.5.
+    return jnp.array([jnp.sin(3.0 * x[0]) + 1.0, 0.3 * x[0]])
+
+
+def test_restarts_vmap_matches_loop():
+    def init_fn(key):
+        return jr.uniform(key, (1,), minval=-4.0, maxval=4.0)
+
+    out = train_restarts(jr.PRNGKey(0), 6, init_fn, _multimodal, max_iter=50)
+    keys = jr.split(jr.PRNGKey(0), 6)
+    loop = [float(levenberg_marquardt(_multimodal, init_fn(k), max_iter=50).cost) for k in keys]
+    np.testing.assert_allclose(out.costs, loop, rtol=1e-10)
+    assert float(out.best.cost) == min(loop)
+    assert len(np.unique(np.round(loop, 6))) > 1  # the starts really found different minima
+
+
+def test_marq_lambda_rule():
+    assert float(marq_lambda_update(1.0, 0.9)) == 0.5
+    assert float(marq_lambda_update(1.0, 0.1)) == 2.0
+    assert float(marq_lambda_update(1.0, 0.5)) == 1.0
+    assert float(marq_lambda_update(1.0, -3.0)) == 2.0
+    assert float(marq_lambda_update(1.0, jnp.nan)) == 2.0
+
+
+def _rosenbrock(x, args):
+    return jnp.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+
+
+def test_rosenbrock_converges_monotonically():
+    calls = []
+    out = levenberg_marquardt(
+        _rosenbrock,
+        jnp.array([-1.2, 1.0]),
+        max_iter=200,
+        cost_min=1e-20,
+        cost_tol=1e-20,
+        grad_tol=1e-14,
+        step_tol=1e-12,
+        callback=lambda *a: calls.append([float(np.asarray(v)) for v in a]),
+        callback_every=5,
+    )
+    np.testing.assert_allclose(out.params, [1.0, 1.0], atol=1e-8)
+    assert bool(out.converged) and int(out.reason) in (COST_MIN, TOLERANCES)
+    hist = np.asarray(out.history)[: int(out.n_iter) + 1]
+    assert np.all(np.diff(hist) <= 0)
+    assert calls and all(c[0] % 5 == 0 or c[0] == int(out.n_iter) for c in calls)
+    assert calls[-1][0] == int(out.n_iter)
+
+
+def test_weight_decay_matches_ridge():
+    # Linear residual b - A theta: marq with decay D minimises |r|^2 + D|theta|^2.
+    rng = np.random.default_rng(1)
+    a = rng.standard_normal((50, 4))
+    b = rng.standard_normal(50)
+    d = 3.0
+    out = levenberg_marquardt(
+        lambda th, args: args[1] - args[0] @ th,
+        jnp.zeros(4),
+        (jnp.asarray(a), jnp.asarray(b)),
+        weight_decay=d,
+        max_iter=100,
+        cost_tol=1e-16,
+        grad_tol=1e-12,
+        step_tol=1e-12,
+    )
+    ridge = np.linalg.solve(a.T @ a + d * np.eye(4), a.T @ b)
+    np.testing.assert_allclose(out.params, ridge, rtol=1e-8)
+    want = (np.sum((b - a @ ridge) ** 2) + d * ridge @ ridge) / (2 * 50)
+    np.testing.assert_allclose(out.cost, want, rtol=1e-10)
+
+
+def test_stagnation_and_nonfinite_are_values():
+    out = levenberg_marquardt(lambda x, _: jnp.array([jnp.nan * x[0]]), jnp.array([1.0]))
+    assert int(out.reason) == NONFINITE and int(out.n_iter) == 0
+    assert not bool(out.converged)
+    # A minimum with nonzero residual: steps stop lowering the cost and lambda runs away.
+    out = levenberg_marquardt(
+        lambda x, _: jnp.array([x[0] - 1.0, x[0] + 1.0]),
+        jnp.array([5.0]),
+        cost_tol=0.0,
+        grad_tol=0.0,
+        step_tol=0.0,
+        max_iter=500,
+    )
+    assert int(out.reason) == LAMBDA_MAX
+    np.testing.assert_allclose(out.params, [0.0], atol=1e-10)
+
+
+def _exp_fit(params, args):
+    t, y = args
+    return y - params["a"] * jnp.exp(-params["c"] * t) - params["b"]
+
+
+def test_one_step_jit_matches_eager():
+    t = jnp.linspace(0.0, 3.0, 40)
+    y = 2.0 * jnp.exp(-1.3 * t) + 0.5 + 0.01 * jnp.sin(7 * t)
+    params = {"a": jnp.array(1.0), "b": jnp.array(0.0), "c": jnp.array(0.5)}
+    state, step, to_params = lm_init(_exp_fit, params, (t, y), weight_decay=1e-3)
+    jitted = jax.jit(step)(state)
+    with jax.disable_jit():
+        eager = step(state)
+    for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager)):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
+    assert int(jitted.n_iter) == 1 and float(jitted.cost) <= float(state.cost)
+    # lm_step is the same pass.
+    again = lm_step(_exp_fit, state, params, (t, y), weight_decay=1e-3)
+    np.testing.assert_allclose(again.theta, jitted.theta, rtol=1e-10, atol=1e-14)
+    assert set(to_params(jitted)) == {"a", "b", "c"}
