@@ -56,6 +56,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "u_max": (float, None),  # default: plant.u_max
         "rise_max": (float, 0.1),
         "overshoot_max": (float, 5.0),
+        "step_window": (float, 0.7),
     },
 }
 
@@ -232,7 +233,7 @@ def _check_semantics(cfg):
         raise ConfigError("reference.levels: need one level per entry of reference.times")
     if any(b <= a for a, b in zip(ref["times"], ref["times"][1:])) or ref["times"][0] < 0:
         raise ConfigError(f"reference.times: must be increasing and >= 0, got {ref['times']}")
-    for k in ("y_max", "rise_max", "overshoot_max"):
+    for k in ("y_max", "rise_max", "overshoot_max", "step_window"):
         if cfg["metrics"][k] <= 0:
             raise ConfigError(f"metrics.{k}: must be > 0, got {cfg['metrics'][k]}")
     if cfg["metrics"].get("u_max", 1.0) <= 0:

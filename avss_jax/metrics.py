@@ -7,7 +7,10 @@ Conventions (stated once, used everywhere):
   `t_k = k Ts`, `t_f = n Ts`. The rectangle rule is exact for the held input `u` and is what
   `trajectories.npz` lets anyone recompute.
 - **Per-step metrics** are measured on each step of the reference, in the window from that step to
-  the next one (or the end): rise time 10-90 % of the step, overshoot past the new level as % of
+  the next one, the end, or `step_window` seconds after it, whichever comes first (default 0.7 s,
+  so that the default steps at 0.5 s and 2.5 s are judged before and after the eq (5) bump at
+  1.25-1.5 s, not on it: the bump's travel excursion is a disturbance, measured by `travel_max`
+  and J, not an overshoot): rise time 10-90 % of the step, overshoot past the new level as % of
   the step size, and steady-state error as % of the step size, from the mean of the last 10 % of
   the window. The headline value is the worst step. A step that never reaches 90 % has an
   infinite rise time.
@@ -32,6 +35,7 @@ class MetricSettings(eqx.Module):
     u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
     rise_max: Float[Array, ""] = eqx.field(converter=_f, default=0.1)
     overshoot_max: Float[Array, ""] = eqx.field(converter=_f, default=5.0)
+    step_window: Float[Array, ""] = eqx.field(converter=_f, default=0.7)
 
 
 def performance_index(t, y, y_ref, u, y_max, u_max) -> Float[Array, ""]:
@@ -40,7 +44,7 @@ def performance_index(t, y, y_ref, u, y_max, u_max) -> Float[Array, ""]:
     return jnp.mean(((y - y_ref) / y_max) ** 2 + (u / u_max) ** 2)
 
 
-def step_metrics(t, y, reference: StepSequence, t_final: float):
+def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.inf):
     """Rise time (s), overshoot (%) and steady-state error (%) for each step of `reference`.
 
     **Returns:** three arrays, one value per step (NaN for a step of zero size or outside the
@@ -49,7 +53,7 @@ def step_metrics(t, y, reference: StepSequence, t_final: float):
     times = reference.times
     levels = reference.levels
     prev = jnp.concatenate([jnp.zeros(1, levels.dtype), levels[:-1]])
-    ends = jnp.concatenate([times[1:], jnp.full(1, t_final)])
+    ends = jnp.minimum(jnp.concatenate([times[1:], jnp.full(1, t_final)]), times + step_window)
 
     def one(t0, t1, y0, y1):
         size = y1 - y0
@@ -89,7 +93,7 @@ def compute_metrics(
     `meets_overshoot`, `meets_requirements`, `status`, and the controller counters.
     """
     out = outputs(sol.x, sol.w, plant)
-    rise, over, sse = step_metrics(sol.t, sol.y, reference, t_final)
+    rise, over, sse = step_metrics(sol.t, sol.y, reference, t_final, settings.step_window)
     rise_w, over_w, sse_w = _nanmax(rise), _nanmax(over), _nanmax(sse)
     meets_rise = rise_w <= settings.rise_max
     meets_over = over_w <= settings.overshoot_max
