@@ -251,7 +251,8 @@ def run(quick: bool = True) -> dict:
                 f"a/{name}",
                 f"jax run (ms), n_sub={n_sub}",
                 f"{t_jax['median'] * 1e3:.2f}",
-                f"[{t_jax['min'] * 1e3:.2f}, {t_jax['max'] * 1e3:.2f}] err {err['jax']:.1e} m; compile {compile_s:.2f} s",
+                f"[{t_jax['min'] * 1e3:.2f}, {t_jax['max'] * 1e3:.2f}] err {err['jax']:.1e} m; "
+                f"compile {compile_s:.2f} s",
             ),
             (
                 f"a/{name}",
