@@ -34,20 +34,21 @@ the criterion is `marq`'s
 
 The whole loop is one `lax.while_loop` inside `eqx.filter_jit`; `train_restarts` `vmap`s it.
 
-**Why marq's rule and not `optimistix.LevenbergMarquardt`.** optimistix 0.1.0's LM is a trust
-region method (`y`-space radius with a 0.01/0.99 acceptance test, QR solve of the augmented
-system, Cauchy-free damped Newton step) which is sound, but (a) Table 3 specifies NNSYSID's
-algorithm and iteration count, and the iteration count of a different damping schedule is not
-comparable; (b) optimistix has no weight-decay term, no per-iteration cost history and no
-restarts; (c) it stops on `rtol/atol` of `y` and `f` only. Measured on the Table 3 sized
-problem (N = 4998 regressors, P = 36 weights, float64, 2-core CPU, same initialisation; see
-`benchmarks`-style numbers in the final report of this module's author):
+**Why marq's rule and not `optimistix.LevenbergMarquardt`.** optimistix 0.1.0's LM is a
+trust-region style method (damped Newton step solved by QR of the augmented system, its own
+acceptance and radius rules) which is sound, but (a) Table 3 specifies NNSYSID's algorithm and
+iteration count, and the iteration count of a different damping schedule is not comparable;
+(b) optimistix has no weight-decay term, no per-iteration cost history and no
+restarts; (c) it stops on `rtol/atol` of `y` and `f` only. Measured on a Table 3 sized
+problem (synthetic input-affine ARX data, N = 4998 regressors, P = 36 weights, float64, a shared
+and loaded 2-core CPU, same initialisation, seed 0, times after compilation):
 
-    marq rule (this module), 500 passes:       cost 4.18e-05   wall ~1.0 s
-    optimistix.LevenbergMarquardt(1e-8, 1e-8): cost 4.18e-05   wall ~2.9 s, 300 steps
+    marq rule (this module), 500 passes:            cost 2.0637e-07   2.0 s
+    scipy least_squares(method="lm"), 3600 nfev:    cost 2.0638e-07   39 s (host callbacks)
+    optimistix.LevenbergMarquardt(1e-8, 1e-8):      cost 2.0648e-07   5.1 s, hit max_steps=500
 
-so optimistix reaches the same minimum but is not faster, and it cannot express the
-reference algorithm; we therefore keep marq's rule.
+so optimistix reaches nearly the same cost but is slower and does not terminate within 500
+steps, and it cannot express the reference algorithm; we therefore keep marq's rule.
 """
 
 from __future__ import annotations
@@ -332,11 +333,16 @@ def _step(problem: _Problem, state: LMState, config: _Config) -> LMState:
 
     if config.callback is not None:
         cb = config.callback
-        jax.lax.cond(
-            (n_iter % config.callback_every == 0) | done | (n_iter == config.max_iter),
-            lambda: jax.debug.callback(cb, n_iter, cost_o, lam_new),
-            lambda: None,
-        )
+
+        def report(n, cost, lam, due):
+            # Filter on the host: under vmap a traced `lax.cond` would become a select and
+            # fire on every pass, so the period test is applied here instead.
+            if bool(due):
+                cb(n, cost, lam)
+
+        # `state.done` on entry: under vmap finished restarts are still stepped (and discarded).
+        due = ~state.done & ((n_iter % config.callback_every == 0) | done | (n_iter == config.max_iter))
+        jax.debug.callback(report, n_iter, cost_o, lam_new, due)
 
     return LMState(
         theta=theta_o,
@@ -534,8 +540,8 @@ def train_restarts(
     - `n_restarts`: number of initialisations (static).
     - `init_fn`: `init_fn(key) -> params`, e.g. `lambda k: NNIOLModel.init(s, sc, key=k)`.
     - `fn`, `args`: residual function and data, as in `levenberg_marquardt`.
-    - `lm_kwargs`: any keyword of `levenberg_marquardt`. A `callback` is called with batched
-      `(n_iter, cost, lam)`.
+    - `lm_kwargs`: any keyword of `levenberg_marquardt`. A `callback` is called once per
+      restart and report, with that restart's scalar `(n_iter, cost, lam)`.
 
     **Returns:**
 

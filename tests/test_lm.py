@@ -159,7 +159,20 @@ def test_restarts_vmap_matches_loop():
     def init_fn(key):
         return jr.uniform(key, (1,), minval=-4.0, maxval=4.0)
 
-    out = train_restarts(jr.PRNGKey(0), 6, init_fn, _multimodal, max_iter=50)
+    calls = []
+    out = train_restarts(
+        jr.PRNGKey(0),
+        6,
+        init_fn,
+        _multimodal,
+        max_iter=50,
+        callback=lambda n, c, lam: calls.append((int(n), float(c))),
+        callback_every=10,
+    )
+    # One report per restart and period (plus each restart's last pass), never every pass.
+    finals = set(np.asarray(out.all_results.n_iter).tolist())
+    assert calls and all(n % 10 == 0 or n in finals for n, _ in calls)
+    assert len(calls) <= 6 * (50 // 10 + 1)
     keys = jr.split(jr.PRNGKey(0), 6)
     loop = [float(levenberg_marquardt(_multimodal, init_fn(k), max_iter=50).cost) for k in keys]
     np.testing.assert_allclose(out.costs, loop, rtol=1e-10)
