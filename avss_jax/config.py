@@ -95,6 +95,26 @@ CONTROLLER_SCHEMAS = {
     },
 }
 
+def _register_plugin_controllers():
+    """Controller kinds defined outside this module: a module `avss_jax.controllers.<kind>` that
+    defines `CONFIG_SCHEMA` (key -> (type, default)), `check(key, c)` (raise ConfigError) and
+    `from_config(c, model, u_max, Ts) -> AbstractController`."""
+    import importlib
+
+    found = {}
+    for kind in ("nnfbl",):
+        try:
+            found[kind] = importlib.import_module(f"avss_jax.controllers.{kind}")
+        except ModuleNotFoundError as e:
+            if e.name != f"avss_jax.controllers.{kind}":
+                raise
+            continue
+        CONTROLLER_SCHEMAS[kind] = found[kind].CONFIG_SCHEMA
+    return found
+
+
+PLUGIN_CONTROLLERS = _register_plugin_controllers()
+
 # Sections that other commands own; `avss run` validates them only as tables.
 FOREIGN_SECTIONS = ("sweep", "tune", "identify")
 SECTIONS = (
@@ -256,6 +276,8 @@ def _check_semantics(cfg):
                     raise ConfigError(f"{key}.{k}: must be >= 0, got {c[k]}")
             if c["direction"] not in (-1.0, 1.0):
                 raise ConfigError(f"{key}.direction: must be -1 or 1, got {c['direction']}")
+        if c["kind"] in PLUGIN_CONTROLLERS:
+            PLUGIN_CONTROLLERS[c["kind"]].check(key, c)
         if c["kind"] == "fbl":
             _check_poles(f"{key}.poles", c["poles"])
             if c["prefilter_pole"] <= 0:
@@ -320,9 +342,11 @@ def build_road(road: dict) -> AbstractRoad:
         raise ConfigError(f"road.{e.field}: {str(e).split(' ', 1)[1]}") from None
 
 
-def build_controller(c: dict, model: PlantParams, u_max: float) -> AbstractController:
+def build_controller(c: dict, model: PlantParams, u_max: float, Ts: float) -> AbstractController:
     kind = c["kind"]
     umax = c.get("u_max") or u_max
+    if kind in PLUGIN_CONTROLLERS:
+        return PLUGIN_CONTROLLERS[kind].from_config(c, model, umax, Ts)
     if kind == "none":
         return OpenLoop()
     if kind == "pid":
@@ -370,7 +394,8 @@ def build(cfg: dict) -> Scenario:
     metrics = MetricSettings(**ms)
     ref = StepSequence(cfg["reference"]["times"], cfg["reference"]["levels"])
     ctrls = {
-        c["name"]: build_controller(c, model, cfg["plant"]["u_max"]) for c in cfg["controllers"]
+        c["name"]: build_controller(c, model, cfg["plant"]["u_max"], cfg["sim"]["Ts"])
+        for c in cfg["controllers"]
     }
     return Scenario(plant, model, build_road(cfg["road"]), ref, sim, metrics, ctrls)
 

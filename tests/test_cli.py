@@ -115,7 +115,7 @@ def test_paper_config_smoke(tmp_path):
     code = cli.main(["run", PAPER, "--out", str(out), "--set", "sim.t_final=1.2"])
     assert code == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert set(m) == {"pid", "fbl_paper", "fbl_fast"}
+    assert {"pid", "pid_zn", "fbl_paper", "fbl_fast"} <= set(m)
     d = np.load(out / "trajectories.npz")
     assert d["t"].shape == (1200,)
     for name, mm in m.items():

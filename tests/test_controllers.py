@@ -215,3 +215,18 @@ def test_compute_metrics_keys_and_comfort_values():
         float(jnp.max(jnp.abs(1.9e5 * (sol.x[:, 1] - sol.w)))) / static
     )
     assert not bool(m["meets_requirements"])  # the passive plant does not track
+
+
+def test_ziegler_nichols_relay_experiment():
+    from avss_jax.ziegler_nichols import relay_experiment, zn_gains
+
+    Ku1, Pu1 = relay_experiment(av.PlantParams(), d=5e-5)
+    Ku2, Pu2 = relay_experiment(av.PlantParams(), d=2e-4)
+    # the limit cycle of a near-linear loop does not depend on the relay amplitude
+    assert Ku2 == pytest.approx(Ku1, rel=0.1) and Pu2 == pytest.approx(Pu1, rel=0.1)
+    assert 0.02 < Pu1 < 0.2 and Ku1 > 0
+    # a heavier car has a slower phase crossover
+    _, Pu_heavy = relay_experiment(av.PlantParams(ms=600.0, mu=80.0), d=1e-4)
+    assert Pu_heavy > Pu1
+    g = zn_gains(Ku1, Pu1)
+    assert g["Kp"] == pytest.approx(0.6 * Ku1) and g["Ti"] == 0.5 * Pu1 and g["Td"] == 0.125 * Pu1

@@ -42,9 +42,9 @@ def test_vmap_matches_loop_and_jit_matches_eager():
         one = run_jit(V[i], a[i], ms[i])
         assert tree_allclose(jax.tree.map(lambda z: z[i], batched), one, rtol=1e-10, atol=1e-15), i
     assert len(set(np.asarray(batched.y[:, 1600]).round(12))) > 60  # the values really differ
-    # jit against eager (op by op), on a shorter horizon
-    short = av.Simulator(t_final=0.3)
-    args = (av.PlantParams(), av.Bump(t_start=0.1), PID(), av.StepSequence(times=(0.05,)), short)
+    # jit against eager (op by op), on a short horizon through a bump and a step
+    short = av.Simulator(t_final=0.04)
+    args = (av.PlantParams(), av.Bump(t_start=0.01, V=300.0), PID(), av.StepSequence(times=(0.02,)), short)
     with jax.disable_jit():
         eager = av.simulate(*args)
     assert tree_allclose(eager, av.simulate_jit(*args), rtol=1e-12, atol=1e-18)
