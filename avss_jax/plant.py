@@ -53,7 +53,9 @@ def signed_sqrt(v: Array, eps: Array) -> Array:
     """`sgn(v) sqrt(|v|)` for eps = 0, else `v / (v^2 + eps^2)^(1/4)`."""
     s = v * v + eps * eps
     safe = jnp.where(s > 0, s, 1.0)
-    return jnp.where(s > 0, v / safe**0.25, 0.0)
+    # sqrt(sqrt(.)) rather than `**0.25`: XLA lowers a real power to exp/log (several times
+    # the cost); the two agree to an ulp.
+    return jnp.where(s > 0, v / jnp.sqrt(jnp.sqrt(safe)), 0.0)
 
 
 def smooth_sign(v: Array, eps: Array) -> Array:
@@ -77,22 +79,24 @@ def _forces(x: Array, p: PlantParams):
     return spring + damper, p.A * x5
 
 
-def drift(x: Float[Array, " 6"], p: PlantParams) -> Float[Array, " 6"]:
-    """`f(x)` of eqs (8), (11)-(16), consistent sign, no road, no input."""
+def _drift_terms(x, p: PlantParams):
     _, x2, x3, x4, x5, x6 = x
     susp, act = _forces(x, p)
     z = p.Ps - smooth_sign(x6, p.eps_x6) * x5
     phi = signed_sqrt(z, p.eps_p)
-    return jnp.stack(
-        [
-            x3,
-            x4,
-            (susp + act) / p.ms,
-            (-susp - act - p.kt * x2) / p.mu,
-            p.gamma * phi * x6 - p.beta * x5 - p.alpha * p.A * (x3 - x4),
-            -x6 / p.tau,
-        ]
-    )
+    return [
+        x3,
+        x4,
+        (susp + act) / p.ms,
+        (-susp - act - p.kt * x2) / p.mu,
+        p.gamma * phi * x6 - p.beta * x5 - p.alpha * p.A * (x3 - x4),
+        -x6 / p.tau,
+    ]
+
+
+def drift(x: Float[Array, " 6"], p: PlantParams) -> Float[Array, " 6"]:
+    """`f(x)` of eqs (8), (11)-(16), consistent sign, no road, no input."""
+    return jnp.stack(_drift_terms(x, p))
 
 
 def input_vector(p: PlantParams) -> Float[Array, " 6"]:
@@ -113,11 +117,15 @@ def vector_field(t: ArrayLike, x: Float[Array, " 6"], args: tuple) -> Float[Arra
     **Returns:** the state derivative. The input enters saturated by `spool_command`.
     """
     p, road, u = args
-    dx = drift(x, p)
+    dx = _drift_terms(x, p)
     w = road(t)
     valve = spool_command(u, p) / p.tau
     wheel = p.kt * w / p.mu  # eq (10)
-    return dx.at[5].add(valve).at[3].add(wheel)
+    # One `stack` of the six components rather than `drift(...).at[i].add(...)`: each scatter is
+    # a separate kernel on the XLA CPU runtime, and this runs 4 times per RK4 step.
+    dx[3] = dx[3] + wheel
+    dx[5] = dx[5] + valve
+    return jnp.stack(dx)
 
 
 def travel(x: Float[Array, "... 6"]) -> Float[Array, ...]:

@@ -155,6 +155,24 @@ def _advance(sim: Simulator, x, t0, args):
         )
         return sol.ys[-1], sol.result == diffrax.RESULTS.successful
     h = sim.Ts / sim.n_sub
+    if sim.solver == "rk4":
+        # Hand-inlined classic RK4: the same arithmetic as diffrax's `RK4` tableau (stages
+        # `k_i = dt f(t_i, y_i)`, the `c = 1` stage at `t1`, `y1 = y0 + sum b_i k_i` in order),
+        # without diffrax's per-step stage `while_loop` and its stacked-stage buffers, which
+        # dominate the cost of a 6-state step on the XLA CPU runtime.
+        def rk4(i, x):
+            ta = t0 + i * h
+            tb = ta + h
+            dt = tb - ta
+            k1 = dt * vector_field(ta, x, args)
+            k2 = dt * vector_field(ta + 0.5 * dt, x + 0.5 * k1, args)
+            k3 = dt * vector_field(ta + 0.5 * dt, x + 0.5 * k2, args)
+            k4 = dt * vector_field(tb, x + k3, args)
+            return x + (k1 * (1 / 6) + k2 * (1 / 3) + k3 * (1 / 3) + k4 * (1 / 6))
+
+        if sim.n_sub == 1:
+            return rk4(0, x), jnp.array(True)
+        return jax.lax.fori_loop(0, sim.n_sub, rk4, x), jnp.array(True)
     state = solver.init(term, t0, t0 + h, x, args)
 
     def body(i, carry):
@@ -223,7 +241,10 @@ def simulate(
         # Freeze after the first failure; a non-finite state is never carried.
         keep = alive & finite & solver_ok & u_ok
         x_next = jnp.where(keep, x_new, x)
-        cstate_next = jax.tree.map(lambda a, b: jnp.where(alive, a, b), cstate_new, cstate)
+        # Leaves the controller passes through unchanged (constant matrices, `Ts`) skip the
+        # freeze: a `where` on them would make them batched under `vmap`, turning e.g. the FBL
+        # prefilter's `Ad @ z` into a batched matmul inside the loop.
+        cstate_next = jax.tree.map(lambda a, b: b if a is b else jnp.where(alive, a, b), cstate_new, cstate)
         return (x_next, cstate_next, status_new, k_fail), (x, y, u_applied, w, r)
 
     n = sim.n_steps
