@@ -1,0 +1,486 @@
+"""Gradient-based retuning of the closed-loop poles (issue 6). Core: no file I/O.
+
+`objective` differentiates through the whole sampled closed loop (5000 samples for the 5 s
+scenario) and returns one scalar per scenario:
+
+    L = J (eq (17)) + w_rise * sum_steps sp(rise_i / rise_max - 1)
+                    + w_overshoot * sum_steps sp(overshoot_i / overshoot_max - 1)
+                    + w_guard * (fraction of samples with the g floor active)
+                    + w_saturation * (fraction of samples with u saturated)
+                    + w_travel * mean sp(|y| / travel_limit - 1)
+
+with `sp(x) = softplus(beta x) / beta` (a smooth hinge: zero well inside the requirement, slope 1
+outside). The pieces are smooth surrogates of the hard metrics of `avss_jax.metrics`, measured on
+the same per-step windows (from each reference step to the next):
+
+- **rise time**: a *soft first-crossing time*. "Not yet reached level `l`" at sample `k` is
+  `n_k = prod_{j <= k} sigmoid((l - prog_j) / kappa)`, so `Ts sum_k n_k` is a smooth estimate of
+  the first time the step's progress `prog` reaches `l`, and `rise = Ts sum_k (n90_k - n10_k)`.
+  The product makes it a *first* crossing, like the hard metric: later dips (the eq (5) bump
+  sits inside the first step's window) do not count. We chose this over a reference-model
+  tracking penalty because it measures the quantity that the requirement is stated in (10-90 %
+  rise) on the same windows: a reference model would impose one particular response shape, and
+  the prefilter alone already has a 10-90 % rise of 0.082 s and a 90 % time of 0.111 s, so an
+  envelope model strict enough to guarantee rise <= 0.1 s is infeasible for any poles.
+- **overshoot**: a soft maximum `kappa_o logsumexp(prog / kappa_o)` of the progress over the
+  window (bias at most `kappa_o ln(N)`, 0.4 % of the step at the defaults).
+- **guards**: the soft fraction of samples with `|Lg Lf^3 h| < g_floor |g0|` (Lie derivative of
+  the design model along the trajectory) and with `|u| > u_max` (through the `tanh` soft
+  saturation, `|u| > u_max tanh(1)` is where the hard clip would act).
+
+The objective runs on `plant.smoothed()` and with the controller's `soft=True` guards: a hard
+clip has zero gradient where it acts. The travel limit is lifted to 1 km (a run that would be
+stopped is penalised by `w_travel` instead of frozen, which would make J discontinuous in the
+poles). Every reported result is re-checked on the exact plant with hard guards (`evaluate_set`).
+
+**Memory.** `simulate` is one `lax.scan`, so reverse mode stores every sample's residuals (Lie
+derivative jvps, RK stages). `rollout` is the same loop as `simulate`, sample for sample, but as a
+scan over segments of a scan over samples with `jax.checkpoint` around each segment: only the
+segment boundaries are stored and each segment is recomputed on the backward pass, so memory is
+O(n / segment + segment) instead of O(n) for about one extra forward pass. (diffrax adjoints do not
+apply: the loop is a `lax.scan` over sampled control, not one `diffeqsolve`.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, Float
+
+from .controllers import Measurement
+from .controllers.fbl import FBL, lie_derivatives
+from .experiment import evaluate
+from .metrics import MetricSettings, performance_index, step_metrics
+from .params import PlantParams
+from .plant import travel
+from .poles import PoleParam
+from .reference import Prefilter, StepSequence
+from .roads import AbstractRoad, Bump
+from .simulate import Simulator, Solution, Status, _advance
+
+AGGREGATES = ("mean", "softmax", "cvar")
+OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
+
+
+class TuneSettings(eqx.Module):
+    """Weights and smoothing scales of the objective, and its aggregation over scenarios.
+
+    - `w_model`: weight of the reference-model term: the mean square of `(y - y_m) / step`,
+      `y_m` the reference through a 4th-order critically damped model with pole `model_pole`
+      (rad/s; 0: the controller's own prefilter pole, i.e. the error `e` of eq (40) itself).
+    - `w_speed`, `s_min`: a bandwidth floor, `w_speed sum_i sp(ln(s_min / |p_i|))` (0 once every
+      pole is faster than `s_min` rad/s; `s_min = 0`: `2.2 / rise_max`, the bandwidth of a
+      first-order lag with the required rise time). It is what lets the tuner leave the paper's
+      poles (39): there the loop hits the travel limit at the bump, the smooth loss is flat in
+      the rise penalty (90 % is never reached) and noisy elsewhere, and its local gradient
+      points to *slower* poles (less control effort; measured: 80 Adam steps took -0.7 to
+      -0.01 rad/s without this term).
+    - `w_rise`, `w_overshoot`, `w_guard`, `w_saturation`, `w_travel`: penalty weights (J is 1).
+    - `beta`: sharpness of the smooth hinges (a transition ~ `1/beta` wide, relative).
+    - `kappa_rise`: width of the soft crossing, as a fraction of the step.
+    - `kappa_overshoot`: temperature of the soft maximum, as a fraction of the step.
+    - `kappa_guard`: width of the soft guard/saturation indicators (relative).
+    - `aggregate`: `"mean"`, `"softmax"` (`T logsumexp(L / T)`, `T = softmax_temperature`) or
+      `"cvar"` (the mean of the worst `ceil(cvar_alpha N)` scenarios).
+    - `eps_v`: the damper smoothing scale (m/s) of the objective's plant *and* of the
+      controller's design model inside the objective (at least this). The 4th Lie derivative
+      holds the 3rd derivative of the `sqrt|v|` damper term, ~`eps_v^-2.5`, so with
+      `plant.smoothed()`'s 1 mm/s the tangents blow up at every zero crossing of the strut
+      velocity: we measured gradients of 1e37 at 1e-3 m/s and of O(10) at 5e-2 m/s (-60 rad/s
+      poles, 2 s horizon). Results are re-checked with the configured model and exact plant.
+    - `gradient`: `"forward"` (forward mode, `jacfwd`: one tangent per parameter, memory
+      independent of the horizon; the default, since a pole set has only 4 parameters) or
+      `"reverse"` (reverse mode through the segment-checkpointed `rollout`).
+    - `segment`: samples per checkpointed segment for `"reverse"` (0: about `sqrt(n)`).
+    """
+
+    w_model: float = 1.0
+    model_pole: float = 0.0
+    w_speed: float = 1.0
+    s_min: float = 0.0
+    w_rise: float = 1.0
+    w_overshoot: float = 1.0
+    w_guard: float = 0.1
+    w_saturation: float = 0.1
+    w_travel: float = 10.0
+    beta: float = 20.0
+    kappa_rise: float = 0.02
+    kappa_overshoot: float = 5e-4
+    kappa_guard: float = 0.05
+    aggregate: str = eqx.field(static=True, default="mean")
+    softmax_temperature: float = 0.05
+    cvar_alpha: float = 0.25
+    eps_v: float = 0.05
+    gradient: str = eqx.field(static=True, default="forward")
+    segment: int = eqx.field(static=True, default=0)
+
+
+# -- the checkpointed closed loop ----------------------------------------------------------------
+
+
+def _segment_length(n: int, segment: int) -> int:
+    target = segment if segment > 0 else max(1, int(round(math.sqrt(n))))
+    target = min(target, n)
+    # The largest divisor of n not above the target (n = 5000 -> 50; 800 -> 25).
+    return max(d for d in range(1, target + 1) if n % d == 0)
+
+
+def rollout(
+    plant: PlantParams,
+    road: AbstractRoad,
+    controller,
+    reference: StepSequence,
+    sim: Simulator,
+    segment: int = 0,
+    checkpoint: bool = True,
+) -> Solution:
+    """`simulate` with segment-wise `jax.checkpoint` (module docstring). Same arithmetic, same
+    `Solution`; `x0` is the origin at rest."""
+    x0 = jnp.zeros(6)
+    cstate0 = controller.init(plant, sim.Ts)
+
+    def body(carry, k):  # identical to simulate()'s body
+        x, cstate, status, k_fail = carry
+        t = k * sim.Ts
+        y = travel(x)
+        w = road(t)
+        r = reference(t)
+        u, cstate_new = controller.step(cstate, t, Measurement(y=y, x=x, w=w), r)
+        alive = status == Status.OK
+        u_ok = jnp.isfinite(u)
+        u_applied = jnp.where(alive & u_ok, u, 0.0)
+        x_new, solver_ok = _advance(sim, x, t, (plant, road, u_applied))
+        finite = jnp.all(jnp.isfinite(x_new))
+        code = jnp.select(
+            [~u_ok, ~solver_ok, ~finite, jnp.abs(travel(x_new)) > sim.travel_limit],
+            [Status.CONTROLLER_FAILURE, Status.SOLVER_FAILURE, Status.NONFINITE, Status.TRAVEL_LIMIT],
+            Status.OK,
+        )
+        fail_now = alive & (code != Status.OK)
+        status_new = jnp.where(alive, code, status).astype(status.dtype)
+        k_fail = jnp.where(fail_now, k.astype(k_fail.dtype), k_fail)
+        keep = alive & finite & solver_ok & u_ok
+        x_next = jnp.where(keep, x_new, x)
+        cstate_next = jax.tree.map(lambda a, b: jnp.where(alive, a, b), cstate_new, cstate)
+        return (x_next, cstate_next, status_new, k_fail), (x, y, u_applied, w, r)
+
+    n = sim.n_steps
+    m = _segment_length(n, segment)
+
+    def seg(carry, ks):
+        return jax.lax.scan(body, carry, ks)
+
+    if checkpoint:
+        seg = jax.checkpoint(seg)
+    carry0 = (x0, cstate0, jnp.asarray(Status.OK, dtype=jnp.int32), jnp.asarray(n, dtype=jnp.int32))
+    ks = jnp.arange(n).reshape(n // m, m)
+    (x_final, cfinal, status, k_fail), outs = jax.lax.scan(seg, carry0, ks)
+    xs, ys, us, ws, rs = (o.reshape(n, *o.shape[2:]) for o in outs)
+    return Solution(
+        t=jnp.arange(n) * sim.Ts,
+        x=xs,
+        y=ys,
+        u=us,
+        w=ws,
+        y_ref=rs,
+        x_final=x_final,
+        status=status,
+        k_fail=k_fail,
+        counters=controller.counters(cfinal),
+    )
+
+
+# -- smooth surrogates of the metrics ----------------------------------------------------------
+
+
+def _hinge(x, beta):
+    return jax.nn.softplus(beta * x) / beta
+
+
+def soft_step_metrics(t, y, reference: StepSequence, t_final: float, Ts: float, s: TuneSettings):
+    """Smooth per-step rise time (s) and overshoot (%) on the windows of `step_metrics`.
+
+    **Returns:** `(rise, overshoot, valid)`, one entry per step of `reference`.
+    """
+    times, levels = reference.times, reference.levels
+    prev = jnp.concatenate([jnp.zeros(1, levels.dtype), levels[:-1]])
+    ends = jnp.concatenate([times[1:], jnp.full(1, t_final)])
+
+    def one(t0, t1, y0, y1):
+        size = y1 - y0
+        mag = jnp.abs(size)
+        valid = (mag > 0) & (t0 < t_final)
+        sgn = jnp.where(size >= 0, 1.0, -1.0)
+        win = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
+        prog = sgn * (y - y0) / jnp.where(mag > 0, mag, 1.0)
+
+        def not_yet(level):
+            logs = jnp.where(win, jax.nn.log_sigmoid((level - prog) / s.kappa_rise), 0.0)
+            return jnp.where(win, jnp.exp(jnp.cumsum(logs)), 0.0)
+
+        rise = Ts * jnp.sum(not_yet(0.9) - not_yet(0.1))
+        z = jnp.where(win, prog / s.kappa_overshoot, -jnp.inf)
+        peak = s.kappa_overshoot * jax.nn.logsumexp(z)
+        over = 100 * (peak - 1.0)
+        return jnp.where(valid, rise, 0.0), jnp.where(valid, over, 0.0), valid
+
+    return jax.vmap(one)(times, ends, prev, levels)
+
+
+class Problem(eqx.Module):
+    """One tuning problem: what is held fixed while `theta` moves.
+
+    - `param`: the `PoleParam` of `theta`;
+    - `controller`: the FBL to tune (its poles are replaced by `param.poles(theta)`);
+    - `plants`, `roads`: the scenarios, batched along a leading axis (`make_scenarios`);
+    - `reference`, `sim`, `metrics`: as in `avss run`.
+    """
+
+    param: PoleParam
+    controller: FBL
+    plants: PlantParams
+    roads: AbstractRoad
+    reference: StepSequence
+    sim: Simulator
+    metrics: MetricSettings
+
+    @property
+    def n_scenarios(self) -> int:
+        return int(jnp.shape(self.plants.ms)[0])
+
+
+def with_poles(controller: FBL, param: PoleParam, theta) -> FBL:
+    re, im = param.poles(theta)
+    return eqx.tree_at(lambda c: (c.poles_re, c.poles_im), controller, (re, im))
+
+
+def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
+    """The smooth objective on one scenario (module docstring). **Returns:** `(L, parts)`."""
+    ctrl = dataclasses.replace(with_poles(problem.controller, problem.param, theta), soft=True)
+    model = ctrl.model
+    ctrl = eqx.tree_at(lambda c: c.model.eps_v, ctrl, jnp.maximum(model.eps_v, settings.eps_v))
+    sim = dataclasses.replace(problem.sim, travel_limit=1e3)
+    sp = plant.smoothed(eps_v=settings.eps_v)
+    sol = rollout(sp, road, ctrl, problem.reference, sim, settings.segment, settings.gradient == "reverse")
+    ms = problem.metrics
+    t_final = sim.n_steps * sim.Ts
+    J = performance_index(sol.t, sol.y, sol.y_ref, sol.u, ms.y_max, ms.u_max)
+    rise, over, valid = soft_step_metrics(sol.t, sol.y, problem.reference, t_final, sim.Ts, settings)
+    b = settings.beta
+    p_rise = jnp.sum(jnp.where(valid, _hinge(rise / ms.rise_max - 1.0, b), 0.0))
+    p_over = jnp.sum(jnp.where(valid, _hinge(over / ms.overshoot_max - 1.0, b), 0.0))
+    _, g = jax.vmap(lambda x: lie_derivatives(x, ctrl.model))(sol.x)
+    _, g0 = lie_derivatives(jnp.zeros(6), ctrl.model)
+    kg = settings.kappa_guard
+    p_guard = jnp.mean(jax.nn.sigmoid((ctrl.g_floor - jnp.abs(g / g0)) / kg))
+    p_sat = jnp.mean(jax.nn.sigmoid((jnp.abs(sol.u) / ctrl.u_max - math.tanh(1.0)) / kg))
+    p_travel = jnp.mean(_hinge(jnp.abs(sol.y) / problem.sim.travel_limit - 1.0, b))
+    pf = Prefilter(jnp.where(settings.model_pole > 0, settings.model_pole, ctrl.prefilter.pole))
+    _, _, Ad, Bd = pf.matrices(sim.Ts)
+    _, y_m = jax.lax.scan(lambda z, r: (Ad @ z + Bd * r, z[0]), jnp.zeros(4), sol.y_ref)
+    levels = problem.reference.levels
+    step = jnp.max(jnp.abs(jnp.diff(jnp.concatenate([jnp.zeros(1), levels]))))
+    p_model = jnp.mean(((sol.y - y_m) / jnp.where(step > 0, step, ms.y_max)) ** 2)
+    speeds = jnp.hypot(*problem.param.continuous(theta))
+    s_min = settings.s_min if settings.s_min > 0 else 2.2 / ms.rise_max
+    p_speed = jnp.sum(_hinge(jnp.log(s_min / speeds), b))
+    L = (
+        J
+        + settings.w_model * p_model
+        + settings.w_speed * p_speed
+        + settings.w_rise * p_rise
+        + settings.w_overshoot * p_over
+        + settings.w_guard * p_guard
+        + settings.w_saturation * p_sat
+        + settings.w_travel * p_travel
+    )
+    L = jnp.where(jnp.isfinite(L), L, 1e3)  # a diverged run is a bad run, not a NaN gradient
+    parts = {
+        "J": J,
+        "rise_soft": jnp.max(jnp.where(valid, rise, -jnp.inf)),
+        "overshoot_soft": jnp.max(jnp.where(valid, over, -jnp.inf)),
+        "p_model": p_model,
+        "p_speed": p_speed,
+        "p_rise": p_rise,
+        "p_overshoot": p_over,
+        "p_guard": p_guard,
+        "p_saturation": p_sat,
+        "p_travel": p_travel,
+    }
+    return L, parts
+
+
+def value_and_grad(theta, problem: Problem, settings: TuneSettings):
+    """`((loss, parts), grad)` of `objective`, in the mode `settings.gradient`."""
+    if settings.gradient == "reverse":
+        return jax.value_and_grad(objective, has_aux=True)(theta, problem, settings)
+    if settings.gradient != "forward":
+        raise ValueError(f"gradient must be 'forward' or 'reverse', got {settings.gradient!r}")
+
+    def f(th):
+        loss, parts = objective(th, problem, settings)
+        return loss, (loss, parts)
+
+    grad, (loss, parts) = jax.jacfwd(f, has_aux=True)(theta)
+    return (loss, parts), grad
+
+
+def aggregate(losses: Float[Array, " n"], settings: TuneSettings) -> Float[Array, ""]:
+    """Mean, soft maximum (`T logsumexp(L / T)`) or CVaR (mean of the worst `ceil(alpha n)`)."""
+    if settings.aggregate == "mean":
+        return jnp.mean(losses)
+    if settings.aggregate == "softmax":
+        T = settings.softmax_temperature
+        return T * jax.nn.logsumexp(losses / T)
+    if settings.aggregate == "cvar":
+        n = losses.shape[0]
+        k = max(1, math.ceil(settings.cvar_alpha * n))
+        return jnp.mean(jax.lax.top_k(losses, k)[0])
+    raise ValueError(f"aggregate must be one of {AGGREGATES}, got {settings.aggregate!r}")
+
+
+def objective(theta, problem: Problem, settings: TuneSettings):
+    """The aggregated smooth objective over the problem's scenarios.
+
+    **Returns:** `(loss, parts)`, `parts` holding per-scenario arrays.
+    """
+    losses, parts = jax.vmap(lambda p, r: scenario_loss(theta, problem, p, r, settings))(
+        problem.plants, problem.roads
+    )
+    parts = dict(parts, loss=losses)
+    return aggregate(losses, settings), parts
+
+
+# -- scenarios -------------------------------------------------------------------------------------
+
+
+def make_scenarios(plant: PlantParams, road: Bump, V=None, a=None, ms=None):
+    """The grid `V x a x ms` (each a list; `None` keeps the base value) as batched `(plants,
+    roads)` PyTrees, plus the list of `{"V", "a", "ms"}` rows. The controller's design model is
+    *not* moved with `ms`: a car does not know its load."""
+    Vs = [float(road.V)] if V is None else [float(v) for v in V]
+    As = [float(road.a)] if a is None else [float(v) for v in a]
+    Ms = [float(plant.ms)] if ms is None else [float(v) for v in ms]
+    rows = [{"V": v, "a": h, "ms": m} for v in Vs for h in As for m in Ms]
+    plants = [dataclasses.replace(plant, ms=jnp.asarray(r["ms"])) for r in rows]
+    roads = [dataclasses.replace(road, V=jnp.asarray(r["V"]), a=jnp.asarray(r["a"])) for r in rows]
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    return stack(plants), stack(roads), rows
+
+
+def _eval_one(ctrl, plant, road, reference, sim, metrics):
+    sol, m = evaluate(plant, road, ctrl, reference, sim, metrics)
+    rise, over, _ = step_metrics(sol.t, sol.y, reference, sim.n_steps * sim.Ts)
+    return dict(m, rise_time_s_steps=rise, overshoot_pct_steps=over)
+
+
+# Module level, so that before/after and tuning/held-out sets of one size share one compile.
+_eval_batch = eqx.filter_jit(eqx.filter_vmap(_eval_one, in_axes=(None, 0, 0, None, None, None)))
+_trajectory = eqx.filter_jit(lambda c, p, r, ref, sim, ms: evaluate(p, r, c, ref, sim, ms)[0])
+
+
+def evaluate_set(problem: Problem, theta, plants=None, roads=None) -> dict[str, Array]:
+    """Exact metrics (the plant as given, hard guards, the configured travel limit) of the
+    controller with `param.poles(theta)` on a batch of scenarios: `evaluate` under `vmap`, plus
+    the per-step `rise_time_s_steps` and `overshoot_pct_steps` (the headline values are the worst
+    step)."""
+    ctrl = dataclasses.replace(with_poles(problem.controller, problem.param, theta), soft=False)
+    plants = problem.plants if plants is None else plants
+    roads = problem.roads if roads is None else roads
+    return _eval_batch(ctrl, plants, roads, problem.reference, problem.sim, problem.metrics)
+
+
+def trajectory(problem: Problem, theta, i: int = 0) -> Solution:
+    """The exact, hard-guard trajectory of scenario `i` (for figures)."""
+    ctrl = dataclasses.replace(with_poles(problem.controller, problem.param, theta), soft=False)
+    p = jax.tree.map(lambda a: a[i], problem.plants)
+    r = jax.tree.map(lambda a: a[i], problem.roads)
+    return _trajectory(ctrl, p, r, problem.reference, problem.sim, problem.metrics)
+
+
+# -- the optimiser ---------------------------------------------------------------------------------
+
+
+def make_optimizer(name: str = "adam", learning_rate: float = 0.05, clip: float = 1.0):
+    """An optax optimiser with global-norm clipping (`clip <= 0` disables it)."""
+    if name not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {name!r}")
+    opt = getattr(optax, name)(learning_rate)
+    return optax.chain(optax.clip_by_global_norm(clip), opt) if clip > 0 else opt
+
+
+def _warmup(problem: Problem, theta, settings: TuneSettings, steps: int = 500):
+    """Phase 1: gradient descent on the bandwidth floor alone (no simulation: microseconds a
+    step) until every pole is faster than `s_min`. Phase 2 (`tune`) then starts where the closed
+    loop is well behaved (the `w_speed` docstring of `TuneSettings`)."""
+    s_min = settings.s_min if settings.s_min > 0 else 2.2 / float(problem.metrics.rise_max)
+    speeds = lambda th: jnp.hypot(*problem.param.continuous(th))  # noqa: E731
+    floor = lambda th: jnp.sum(_hinge(jnp.log(1.05 * s_min / speeds(th)), settings.beta))  # noqa: E731
+    opt = optax.adam(0.1)
+    state = opt.init(theta)
+    grad = jax.jit(jax.grad(floor))
+    for _ in range(steps):
+        if float(jnp.min(speeds(theta))) >= 1.05 * s_min:
+            break
+        updates, state = opt.update(grad(theta), state, theta)
+        theta = optax.apply_updates(theta, updates)
+    return theta
+
+
+@dataclasses.dataclass
+class TuneResult:
+    theta0: np.ndarray
+    theta: np.ndarray  # the best iterate by loss
+    history: list[dict]  # one row per iteration: iteration, loss, parts, theta
+    best_iteration: int
+
+
+def tune(
+    problem: Problem,
+    theta0,
+    settings: TuneSettings = TuneSettings(),
+    optimizer: optax.GradientTransformation | None = None,
+    iterations: int = 100,
+    callback: Callable[[dict], None] | None = None,
+) -> TuneResult:
+    """Minimise `objective` over `theta` from `theta0` with `optimizer` (Adam, lr 0.05, by
+    default), after the bandwidth warm-up `_warmup` when `settings.w_speed > 0`. Returns the
+    best iterate seen (a non-convex problem: the last one can be worse).
+
+    `callback(row)` is called after each evaluation (for progress); `row` has `iteration`,
+    `loss`, the mean of each part and `theta`.
+    """
+    optimizer = optimizer or make_optimizer()
+    theta = jnp.asarray(theta0, dtype=float)
+
+    @eqx.filter_jit
+    def step(theta, state, problem):
+        (loss, parts), grad = value_and_grad(theta, problem, settings)
+        grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+        updates, state = optimizer.update(grad, state, theta)
+        return optax.apply_updates(theta, updates), state, loss, parts
+
+    if settings.w_speed > 0:
+        theta = _warmup(problem, theta, settings)
+    state = optimizer.init(theta)
+    history, best, best_loss, best_i = [], theta, np.inf, 0
+    for i in range(iterations + 1):
+        new, new_state, loss, parts = step(theta, state, problem)
+        row = {"iteration": i, "loss": float(loss)}
+        row.update({k: float(jnp.mean(v)) for k, v in parts.items() if k != "loss"})
+        row["theta"] = np.asarray(theta).tolist()
+        history.append(row)
+        if callback is not None:
+            callback(row)
+        if np.isfinite(row["loss"]) and row["loss"] < best_loss:
+            best, best_loss, best_i = theta, row["loss"], i
+        if i < iterations:  # the last pass only scores the final iterate
+            theta, state = new, new_state
+    return TuneResult(np.asarray(theta0), np.asarray(best), history, best_i)
