@@ -103,6 +103,7 @@ def write_toml(path: str, cfg: dict):
 
 def cmd_run(args) -> int:
     from .experiment import evaluate_jit
+    from .metrics import step_metrics
     from .plotting import write_run_figures
     from .report import table4_markdown
 
@@ -111,8 +112,18 @@ def cmd_run(args) -> int:
     results = {}
     for name, ctrl in scen.controllers.items():
         sol, m = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
-        results[name] = (sol, metrics_to_json(m))
-        mm = results[name][1]
+        mm = metrics_to_json(m)
+        rise, over, sse = step_metrics(
+            sol.t, sol.y, scen.reference, scen.sim.n_steps * scen.sim.Ts, scen.metrics.step_window
+        )
+        mm["per_step"] = {
+            "t": to_jsonable(scen.reference.times),
+            "level": to_jsonable(scen.reference.levels),
+            "rise_time_s": to_jsonable(rise),
+            "overshoot_pct": to_jsonable(over),
+            "steady_state_error_pct": to_jsonable(sse),
+        }
+        results[name] = (sol, mm)
         print(
             f"[avss run] {name:>12s}: status={mm['status']:<18s} J={_fmt(mm['J'])} "
             f"rise={_fmt(mm['rise_time_s'])} s overshoot={_fmt(mm['overshoot_pct'])} % "
@@ -145,9 +156,7 @@ def cmd_run(args) -> int:
             {n: arrays[f"{n}.u"] for n in results},
             float(scen.metrics.u_max),
         )
-    print(
-        f"[avss run] wrote {args.out}/ (config.toml, trajectories.npz, metrics.json, table4.md, figures/)"
-    )
+    print(f"[avss run] wrote {args.out}/ (config.toml, trajectories.npz, metrics.json, table4.md, figures/)")
     return 0
 
 

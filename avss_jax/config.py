@@ -95,6 +95,7 @@ CONTROLLER_SCHEMAS = {
     },
 }
 
+
 def _register_plugin_controllers():
     """Controller kinds defined outside this module: a module `avss_jax.controllers.<kind>` that
     defines `CONFIG_SCHEMA` (key -> (type, default)), `check(key, c)` (raise ConfigError) and
@@ -217,8 +218,7 @@ def resolve(raw: dict[str, Any]) -> dict[str, Any]:
         names.add(name)
         if kind not in CONTROLLER_SCHEMAS:
             raise ConfigError(
-                f"controllers.{name}.kind: must be one of {', '.join(CONTROLLER_SCHEMAS)}, "
-                f"got {kind!r}"
+                f"controllers.{name}.kind: must be one of {', '.join(CONTROLLER_SCHEMAS)}, got {kind!r}"
             )
         body = _fill(f"controllers.{name}", CONTROLLER_SCHEMAS[kind], c)
         cfg["controllers"].append({"name": name, "kind": kind, **body})

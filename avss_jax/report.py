@@ -36,8 +36,7 @@ def table4_markdown(metrics: dict[str, dict], cfg: dict) -> str:
         lines.append("| " + " | ".join(row) + " |")
     for key, label in (("meets_requirements", "Meets rise & overshoot"), ("status", "Status")):
         row = [label, "", "", ""] + [
-            str(_cell(metrics[n].get(key)) if key != "status" else metrics[n]["status"])
-            for n in names
+            str(_cell(metrics[n].get(key)) if key != "status" else metrics[n]["status"]) for n in names
         ]
         lines.append("| " + " | ".join(row) + " |")
     kinds = ", ".join(f"{c['name']} = {c['kind']}" for c in cfg["controllers"])

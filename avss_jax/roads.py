@@ -53,9 +53,7 @@ class Bump(AbstractRoad):
     def __call__(self, t):
         s = t - self.t_start
         inside = (s >= 0) & (s <= self.lam / self.V)
-        return jnp.where(
-            inside, 0.5 * self.a * (1 - jnp.cos(2 * jnp.pi * self.V * s / self.lam)), 0.0
-        )
+        return jnp.where(inside, 0.5 * self.a * (1 - jnp.cos(2 * jnp.pi * self.V * s / self.lam)), 0.0)
 
 
 class Step(AbstractRoad):

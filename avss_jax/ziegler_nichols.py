@@ -32,7 +32,10 @@ def relay_experiment(
     forms (fewer than 4 upward zero crossings).
     """
     sol = simulate_jit(
-        plant, Flat(), Relay(d=d), StepSequence(times=(0.0,), levels=(0.0,)),
+        plant,
+        Flat(),
+        Relay(d=d),
+        StepSequence(times=(0.0,), levels=(0.0,)),
         Simulator(t_final=t_final, Ts=Ts),
     )
     half = len(sol.t) // 2

@@ -20,9 +20,38 @@ def tree_allclose(a, b, rtol=VMAP_RTOL, atol=0.0):
     )
 
 
+def tree_close_scaled(a, b, rtol=1e-9):
+    """Every leaf (and every column of 2-D leaves) agrees to `rtol` of its largest magnitude:
+    the right check for states that span 16 orders of magnitude (pressure ~1e6 Pa next to
+    spool travel ~1e-6 m), where elementwise relative checks fail at zero crossings."""
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    if len(la) != len(lb):
+        return False
+    for x, y in zip(la, lb):
+        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+        x2 = x.reshape(x.shape[0], -1) if x.ndim > 1 else x[:, None] if x.ndim else x.reshape(1, 1)
+        y2 = y.reshape(x2.shape)
+        scale = np.maximum(np.abs(y2).max(axis=0), 1e-300)
+        if not np.all(np.abs(x2 - y2).max(axis=0) <= rtol * scale):
+            return False
+    return True
+
+
 TABLE1 = dict(
-    ms=290.0, mu=40.0, ks_lin=2.35e4, ks_nl=2.35e6, kt=1.9e5, bs_lin=700.0, bs_nl=400.0,
-    bs_sym=400.0, alpha=4.515e13, beta=1.0, gamma=1.545e9, A=3.35e-4, Ps=10342500.0, tau=3.33e-2,
+    ms=290.0,
+    mu=40.0,
+    ks_lin=2.35e4,
+    ks_nl=2.35e6,
+    kt=1.9e5,
+    bs_lin=700.0,
+    bs_nl=400.0,
+    bs_sym=400.0,
+    alpha=4.515e13,
+    beta=1.0,
+    gamma=1.545e9,
+    A=3.35e-4,
+    Ps=10342500.0,
+    tau=3.33e-2,
 )
 
 
@@ -42,8 +71,13 @@ def scipy_open_loop(t_eval, p=None, a=0.11, V=30.0, lam=7.5, t_start=1.25, u=0.0
     def rhs(t, x):
         x1, x2, x3, x4, x5, x6 = x
         d, v = x2 - x1, x4 - x3
-        fs = (p["ks_lin"] * d + p["ks_nl"] * d**3 + p["bs_lin"] * v - p["bs_sym"] * abs(v)
-              + p["bs_nl"] * np.sqrt(abs(v)) * np.sign(v))
+        fs = (
+            p["ks_lin"] * d
+            + p["ks_nl"] * d**3
+            + p["bs_lin"] * v
+            - p["bs_sym"] * abs(v)
+            + p["bs_nl"] * np.sqrt(abs(v)) * np.sign(v)
+        )
         z = p["Ps"] - np.sign(x6) * x5
         phi = np.sign(z) * np.sqrt(abs(z))
         return [
@@ -63,9 +97,9 @@ def scipy_open_loop(t_eval, p=None, a=0.11, V=30.0, lam=7.5, t_start=1.25, u=0.0
         if hi <= lo:
             continue
         sel = (t_eval >= lo) & (t_eval <= hi)
-        sol = solve_ivp(rhs, (lo, hi), x, method="DOP853", rtol=1e-11, atol=1e-13,
-                        t_eval=t_eval[sel], max_step=1e-3)
+        sol = solve_ivp(
+            rhs, (lo, hi), x, method="DOP853", rtol=1e-11, atol=1e-13, t_eval=t_eval[sel], max_step=1e-3
+        )
         out[sel] = sol.y.T
-        x = solve_ivp(rhs, (lo, hi), x, method="DOP853", rtol=1e-11, atol=1e-13,
-                      max_step=1e-3).y[:, -1]
+        x = solve_ivp(rhs, (lo, hi), x, method="DOP853", rtol=1e-11, atol=1e-13, max_step=1e-3).y[:, -1]
     return out

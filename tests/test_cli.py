@@ -86,18 +86,31 @@ def test_bad_controller_settings(capsys, tmp_path, sets, needle):
 def test_bad_files(capsys, tmp_path):
     _fail(capsys, tmp_path, ["run", str(tmp_path / "missing.toml")], "missing.toml")
     _fail(capsys, tmp_path, ["run", _write(tmp_path, "[plant\nms = 1")], "invalid TOML")
-    _fail(capsys, tmp_path, ["run", _write(tmp_path, "[[controllers]]\nname='a'\nkind='lqr'\n")],
-          "controllers.a.kind")
-    _fail(capsys, tmp_path, ["run", _write(tmp_path, "[[controllers]]\nname='a'\nkind='none'\n"
-                                                      "[[controllers]]\nname='a'\nkind='none'\n")],
-          "duplicate")
+    _fail(
+        capsys,
+        tmp_path,
+        ["run", _write(tmp_path, "[[controllers]]\nname='a'\nkind='lqr'\n")],
+        "controllers.a.kind",
+    )
+    _fail(
+        capsys,
+        tmp_path,
+        [
+            "run",
+            _write(
+                tmp_path, "[[controllers]]\nname='a'\nkind='none'\n[[controllers]]\nname='a'\nkind='none'\n"
+            ),
+        ],
+        "duplicate",
+    )
 
 
 def test_bad_config_subprocess_has_no_traceback(tmp_path):
     out = tmp_path / "o"
     r = subprocess.run(
         [sys.executable, "-m", "avss_jax.cli", "run", OPEN, "--out", str(out), "--set", "plant.ms=-1"],
-        capture_output=True, text=True,
+        capture_output=True,
+        text=True,
     )
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and r.stderr.count("\n") == 1
@@ -119,8 +132,15 @@ def test_paper_config_smoke(tmp_path):
     d = np.load(out / "trajectories.npz")
     assert d["t"].shape == (1200,)
     for name, mm in m.items():
-        for k in ("J", "rise_time_s", "overshoot_pct", "steady_state_error_pct", "control_peak_pct",
-                  "status", "n_saturated"):
+        for k in (
+            "J",
+            "rise_time_s",
+            "overshoot_pct",
+            "steady_state_error_pct",
+            "control_peak_pct",
+            "status",
+            "n_saturated",
+        ):
             assert k in mm
         assert mm["J"] == pytest.approx(_recompute_J(d, name, 0.1, 1e-3), rel=1e-12)
     assert (out / "table4.md").read_text().count("|") > 20

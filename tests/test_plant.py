@@ -28,8 +28,14 @@ def test_open_loop_cli_matches_scipy(tmp_path, sets, oracle):
     for s in sets:
         cmd += ["--set", s]
     subprocess.run(cmd, check=True, capture_output=True)
-    for f in ["config.toml", "trajectories.npz", "metrics.json", "figures/road.png",
-              "figures/travel.png", "figures/control.png"]:
+    for f in [
+        "config.toml",
+        "trajectories.npz",
+        "metrics.json",
+        "figures/road.png",
+        "figures/travel.png",
+        "figures/control.png",
+    ]:
         assert (out / f).is_file(), f
     d = np.load(out / "trajectories.npz")
     assert set(d.files) >= {"t", "w", "y_ref", "passive.x", "passive.y", "passive.u"}

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import FD_RTOL, tree_allclose
+from helpers import FD_RTOL, tree_close_scaled
 
 import avss_jax as av
 from avss_jax.controllers.fbl import FBL, poles_to_arrays
@@ -18,36 +18,53 @@ REF = av.StepSequence()
 # Small steps and bumps: the closed loop stays out of saturation. Saturated runs through the
 # full bump are chaotic (a 1e-14 relative change of ms moves the travel by ~0.6 mm, README), so
 # vmap-vs-loop equality to round-off is only meaningful in the well-conditioned regime.
-SMALL_REF = av.StepSequence(levels=(0.005, -0.005, 0.0))
+SMALL_REF = av.StepSequence(levels=(0.002, -0.002, 0.0))
 
 
 def _run(V, a, ms):
+    """The passive plant through the full bump: nonlinear, but no controller switching."""
+    return av.simulate(av.PlantParams(ms=ms), av.Bump(a=a, V=V), av.OpenLoop(), REF, SIM)
+
+
+def _run_fbl(pole, g_floor, ms):
+    """FBL on the small-step reference, flat road: stays out of saturation."""
     p = av.PlantParams(ms=ms)
-    ctrl = FBL(p.smoothed(), *poles_to_arrays([-30.0, -30.0, -35.0, -35.0]))
-    return av.simulate(p, av.Bump(a=a, V=V), ctrl, SMALL_REF, SIM)
+    poles = poles_to_arrays([-30.0, -30.0, -35.0, -35.0])[0] * pole / 30.0
+    ctrl = FBL(p.smoothed(), poles, jnp.zeros(4), g_floor=g_floor)
+    return av.simulate(p, av.Flat(), ctrl, SMALL_REF, SIM)
 
 
 run_jit = eqx.filter_jit(_run)
+run_fbl_jit = eqx.filter_jit(_run_fbl)
+
+
+def _check_vmap_vs_loop(fn, fn_jit, args):
+    batched = eqx.filter_jit(jax.vmap(fn))(*args)
+    assert np.all(np.asarray(batched.status) == 0)
+    for i in range(args[0].shape[0]):
+        one = fn_jit(*(a[i] for a in args))
+        assert tree_close_scaled(jax.tree.map(lambda z: z[i], batched), one, rtol=1e-9), i
+    assert len(set(np.asarray(batched.y[:, 1600]).round(12))) > len(args[0]) - 4  # values differ
+    return batched
 
 
 def test_vmap_matches_loop_and_jit_matches_eager():
-    key = jax.random.key(1)
-    k1, k2, k3 = jax.random.split(key, 3)
+    k1, k2, k3 = jax.random.split(jax.random.key(1), 3)
     V = jax.random.uniform(k1, (64,), minval=15.0, maxval=40.0)
-    a = jax.random.uniform(k2, (64,), minval=0.0, maxval=0.01)
+    a = jax.random.uniform(k2, (64,), minval=0.02, maxval=0.12)
     ms = jax.random.uniform(k3, (64,), minval=250.0, maxval=450.0)
-    batched = eqx.filter_jit(jax.vmap(_run))(V, a, ms)
-    assert np.all(np.asarray(batched.status) == 0)
-    for i in range(64):
-        one = run_jit(V[i], a[i], ms[i])
-        assert tree_allclose(jax.tree.map(lambda z: z[i], batched), one, rtol=1e-10, atol=1e-15), i
-    assert len(set(np.asarray(batched.y[:, 1600]).round(12))) > 60  # the values really differ
+    _check_vmap_vs_loop(_run, run_jit, (V, a, ms))
+    # controller parameters too, in closed loop
+    pole = jax.random.uniform(k1, (16,), minval=20.0, maxval=60.0)
+    g_floor = jax.random.uniform(k2, (16,), minval=0.0, maxval=0.5)
+    b = _check_vmap_vs_loop(_run_fbl, run_fbl_jit, (pole, g_floor, ms[:16]))
+    assert np.all(np.asarray(b.counters["n_saturated"]) == 0)  # the well-conditioned regime
     # jit against eager (op by op), on a short horizon through a bump and a step
     short = av.Simulator(t_final=0.04)
     args = (av.PlantParams(), av.Bump(t_start=0.01, V=300.0), PID(), av.StepSequence(times=(0.02,)), short)
     with jax.disable_jit():
         eager = av.simulate(*args)
-    assert tree_allclose(eager, av.simulate_jit(*args), rtol=1e-12, atol=1e-18)
+    assert tree_close_scaled(eager, av.simulate_jit(*args), rtol=1e-12)
 
 
 def test_new_parameter_values_do_not_recompile():
@@ -65,12 +82,13 @@ def test_new_parameter_values_do_not_recompile():
 
 
 def _objective(theta, names, t_final=2.0):
-    """A scalar of the trajectory: mean squared travel of the smooth plant, FBL, a small bump."""
+    """A scalar of the trajectory: mean squared travel of the smooth passive plant under the bump.
+
+    (Gradients through the closed FBL loop are checked in tests/test_tune.py.)"""
     plant_kw = {n: theta[i] for i, n in enumerate(names) if n != "V"}
     V = theta[names.index("V")] if "V" in names else 30.0
     p = dataclasses.replace(av.PlantParams().smoothed(), **plant_kw)
-    ctrl = FBL(p, *poles_to_arrays([-30.0, -30.0, -35.0, -35.0]))
-    sol = av.simulate(p, av.Bump(a=0.01, V=V, t_start=0.5), ctrl, SMALL_REF, av.Simulator(t_final=t_final))
+    sol = av.simulate(p, av.Bump(V=V, t_start=0.5), av.OpenLoop(), REF, av.Simulator(t_final=t_final))
     return jnp.mean(sol.y**2)
 
 
@@ -79,7 +97,7 @@ def _objective(theta, names, t_final=2.0):
     [
         (["ms", "V"], [290.0, 30.0]),
         (["eps_v", "bs_nl", "ks_lin"], [1e-3, 400.0, 2.35e4]),
-        (["Ps", "tau", "kt"], [10342500.0, 3.33e-2, 1.9e5]),
+        (["kt", "bs_lin", "mu"], [1.9e5, 700.0, 40.0]),
     ],
 )
 def test_grad_matches_central_fd(names, theta0):
@@ -120,16 +138,20 @@ def test_adaptive_solver_agrees_and_reports_status():
     assert int(adapt.status) == 0
     assert float(jnp.max(jnp.abs(fixed.y - adapt.y))) < 1e-6
     starved = av.simulate_jit(
-        p, av.Bump(), av.OpenLoop(), REF, av.Simulator(adaptive=True, solver="dopri5", max_steps=1,
-                                                       rtol=1e-12, atol=1e-14)
+        p,
+        av.Bump(),
+        av.OpenLoop(),
+        REF,
+        av.Simulator(adaptive=True, solver="dopri5", max_steps=1, rtol=1e-12, atol=1e-14),
     )
     assert int(starved.status) == av.Status.SOLVER_FAILURE
 
 
 def test_divergence_is_a_status_not_an_exception():
     """A travel-limit breach is flagged, the run is frozen, and arrays stay finite."""
-    sol = av.simulate_jit(av.PlantParams(), av.Bump(a=0.11), av.OpenLoop(), REF,
-                          av.Simulator(travel_limit=1e-3))
+    sol = av.simulate_jit(
+        av.PlantParams(), av.Bump(a=0.11), av.OpenLoop(), REF, av.Simulator(travel_limit=1e-3)
+    )
     assert int(sol.status) == av.Status.TRAVEL_LIMIT
     assert 1250 < int(sol.k_fail) < 1400
     assert np.all(np.isfinite(np.asarray(sol.x)))
