@@ -216,10 +216,19 @@ def run(args) -> int:
     timings = []
     t_start = time.perf_counter()
     stopped = False
+    stored = [store.load(i) if writer else (None, None) for i in range(plan.n_chunks)]
+    done = np.array([h is not None for h, _ in stored])
+    if jax.process_count() > 1:
+        # Every process must run the same chunks (they are collective): process 0, which owns
+        # the files, decides.
+        from jax.experimental import multihost_utils
+
+        done = np.asarray(multihost_utils.broadcast_one_to_all(done))
     for i in range(plan.n_chunks):
-        host, why = store.load(i)
-        if host is not None:
-            results[i] = host
+        host, why = stored[i]
+        if done[i]:
+            if host is not None:
+                results[i] = host
             reused += 1
             continue
         if why:
@@ -239,10 +248,10 @@ def run(args) -> int:
         n_computed += m
         timings.append(dt)
         fails = S.status_counts(host)
-        left = plan.n_scenarios - sum(plan.chunk(j).shape[0] for j in results)
+        left = max(0, plan.n_scenarios - (i + 1) * plan.chunk_size)
         rate = m / dt
         steady = timings[1:] or timings  # the first chunk includes compilation
-        eta = left / (plan.chunk_size / (sum(steady) / len(steady)))
+        eta = left * (sum(steady) / len(steady)) / plan.chunk_size
         _log(
             f"chunk {i + 1}/{plan.n_chunks}: {m} scenarios x {nc} in {dt:.2f} s "
             f"({rate:.1f} scenarios/s, {rate * nc:.1f} runs/s)"
@@ -251,11 +260,13 @@ def run(args) -> int:
         )
     if reused:
         _log(f"reused {reused} stored chunk(s) of this sweep")
-    if stopped or len(results) < plan.n_chunks:
+    if stopped or (writer and len(results) < plan.n_chunks):
         _log(
             f"stopped after {computed} new chunk(s) (--max-chunks): {len(results)}/{plan.n_chunks} "
             f"done; re-run the same command to resume"
         )
+        return 0
+    if not writer:
         return 0
     cols = S.assemble(plan, [results[i] for i in range(plan.n_chunks)])
     summary = S.summarize(plan, cols)
@@ -271,8 +282,6 @@ def run(args) -> int:
         "wall_s": wall,
         "runs_per_s": n_computed * nc / sum(timings) if timings else None,
     }
-    if not writer:
-        return 0
     with AtomicDir(out) as tmp:
         write_toml(os.path.join(tmp, "config.toml"), cfg)
         write_csv(os.path.join(tmp, "sweep.csv"), cols)

@@ -127,6 +127,8 @@ def test_rows_equal_avss_run_with_set(ref, tmp_path):
             for k in plan.keys:
                 assert float(r[k]) == plan.values[i, plan.keys.index(k)]
             for k, v in metrics[r["controller"]].items():
+                if isinstance(v, (dict, list)):  # per-step detail: the table has the worst step
+                    continue
                 _close(r[k], v, f"scenario {i} {r['controller']} {k}")
 
 
