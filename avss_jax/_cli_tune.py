@@ -277,7 +277,7 @@ def run(args) -> int:
             np.asarray(sols["before"].y_ref),
             {k: np.asarray(s.y) for k, s in sols.items()},
             os.path.join(fig_dir, "travel_before_after.png"),
-            title=f"Suspension travel, {name} before/after tuning (scenario {rows[0]})",
+            title=f"Travel, {name} before/after tuning (V={rows[0]['V']:g} m/s, a={rows[0]['a']:g} m)",
         )
         control_figure(
             tt,

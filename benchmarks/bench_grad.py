@@ -45,6 +45,7 @@ def _problem(t_final: float, n: int = 1):
 
 
 def _memory(compiled) -> dict:
+    compiled = getattr(compiled, "compiled", compiled)  # equinox wraps jax's Compiled
     m = compiled.memory_analysis()
     if m is None:
         return {}
