@@ -158,6 +158,7 @@ def test_paper_config_full(tmp_path):
         assert m[name]["J"] == pytest.approx(_recompute_J(d, name, 0.1, 1e-3), rel=1e-12)
     fast = m["fbl_fast"]
     assert fast["status"] == "ok"
-    assert fast["J"] < m["pid"]["J"]
+    assert fast["J"] < m["pid"]["J"] and fast["J"] < m["pid_zn"]["J"]
+    assert fast["rise_time_s"] <= 0.1 and fast["overshoot_pct"] <= 5.0 and fast["meets_requirements"]
     # the paper's poles (39) are far too slow: reported, not hidden
     assert m["fbl_paper"]["J"] > fast["J"]
