@@ -18,9 +18,9 @@ do all the work.
 
 `domain = "discrete"` (for NNFBL, whose error dynamics are in `z`): each continuous pole `p` maps
 to `z = exp(p Ts)`, so `|z| = exp(Re(p) Ts) < 1`: strictly inside the unit circle for every
-`theta` (in float64 as long as `exp(a) Ts > 1e-16`, i.e. speeds above 1e-13 rad/s), with the same speed bound (`|z| > exp(-s_max Ts)`) and the same log-speed scaling. It
-covers the open unit disc off the negative real axis, which is every pole a sampled continuous
-design can have.
+`theta` (in float64 as long as `exp(a) Ts > 1e-16`, i.e. speeds above 1e-13 rad/s), with the
+same speed bound (`|z| > exp(-s_max Ts)`) and the same log-speed scaling. It covers the open unit
+disc off the negative real axis, which is every pole a sampled continuous design can have.
 
 `coefficients` is the explicit map to the monic characteristic polynomial
 `prod (x - p_i) = x^n + c[0] x^(n-1) + ... + c[n-1]` (eq (37); `x = s` or `z`), computed in real
