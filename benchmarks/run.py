@@ -110,6 +110,7 @@ def main(argv=None) -> int:
         results["targets"] += list(out.get("targets", []))
         out["wall_s"] = wall
         results["workloads"][name] = out
+        _write(args.out, results)  # partial results survive an interrupted run
     results["total_wall_s"] = time.perf_counter() - t_all
     results["machine"]["load_avg_end"] = os.getloadavg()
     print(_fmt_rows(rows))
@@ -120,9 +121,13 @@ def main(argv=None) -> int:
     ]
     print(_fmt_rows(trows))
     print(f"\ntotal {results['total_wall_s']:.0f} s; wrote {args.out}")
-    with open(args.out, "w") as f:
-        json.dump(results, f, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    _write(args.out, results)
     return 0
+
+
+def _write(path, results):
+    with open(path, "w") as f:
+        json.dump(results, f, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
 
 
 if __name__ == "__main__":
