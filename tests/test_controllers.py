@@ -225,8 +225,8 @@ def test_ziegler_nichols_relay_experiment():
     # the limit cycle of a near-linear loop does not depend on the relay amplitude
     assert Ku2 == pytest.approx(Ku1, rel=0.1) and Pu2 == pytest.approx(Pu1, rel=0.1)
     assert 0.02 < Pu1 < 0.2 and Ku1 > 0
-    # a heavier car has a slower phase crossover
-    _, Pu_heavy = relay_experiment(av.PlantParams(ms=600.0, mu=80.0), d=1e-4)
-    assert Pu_heavy > Pu1
+    # the relay really measures the loop: a 4x valve gain gives a 4x smaller ultimate gain
+    Ku4, _ = relay_experiment(av.PlantParams(Kv=4.0), d=5e-5)
+    assert Ku4 == pytest.approx(Ku1 / 4, rel=0.15)
     g = zn_gains(Ku1, Pu1)
     assert g["Kp"] == pytest.approx(0.6 * Ku1) and g["Ti"] == 0.5 * Pu1 and g["Td"] == 0.125 * Pu1
