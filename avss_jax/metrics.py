@@ -67,7 +67,8 @@ def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.
         t90 = jnp.min(jnp.where(win & (prog >= 0.9), t, big))
         rise = t90 - jnp.where(jnp.isfinite(t10), t10, t0)
         over = 100 * jnp.maximum(jnp.max(jnp.where(win, prog, -big)) - 1.0, 0.0)
-        tail = win & (t >= t1 - 0.1 * (t1 - t0))
+        t_last = jnp.max(jnp.where(win, t, -big))  # the window's last sample
+        tail = win & (t >= t_last - 0.1 * (t1 - t0))
         mean_tail = jnp.sum(jnp.where(tail, y, 0.0)) / jnp.maximum(jnp.sum(tail), 1)
         sse = 100 * jnp.abs(mean_tail - y1) / jnp.where(mag > 0, mag, 1.0)
         nan = jnp.nan

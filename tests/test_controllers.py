@@ -230,3 +230,38 @@ def test_ziegler_nichols_relay_experiment():
     assert Ku4 == pytest.approx(Ku1 / 4, rel=0.15)
     g = zn_gains(Ku1, Pu1)
     assert g["Kp"] == pytest.approx(0.6 * Ku1) and g["Ti"] == 0.5 * Pu1 and g["Td"] == 0.125 * Pu1
+
+
+def test_every_metric_on_a_hand_built_trajectory():
+    """compute_metrics on a Solution built by hand, every value computed on paper."""
+    from avss_jax.simulate import Solution
+
+    p = av.PlantParams()
+    n, Ts = 10, 0.1
+    t = jnp.arange(n) * Ts
+    # body at rest at x1 = 0, wheel displaced: y = x2 = 0.01 m from sample 5; no velocities
+    x2 = jnp.where(t >= 0.5, 0.01, 0.0)
+    x = jnp.zeros((n, 6)).at[:, 1].set(x2).at[:, 4].set(1e5)  # 1e5 Pa pressure drop throughout
+    y = x2
+    r = jnp.where(t >= 0.5, 0.01, 0.0)
+    u = jnp.zeros(n).at[3].set(5e-4)
+    w = jnp.zeros(n)
+    sol = Solution(t=t, x=x, y=y, u=u, w=w, y_ref=r, x_final=x[-1], status=jnp.array(0),
+                   k_fail=jnp.array(n), counters={"n_saturated": jnp.array(2.0)})
+    ref = av.StepSequence(times=(0.5,), levels=(0.01,))
+    m = compute_metrics(sol, p, ref, MetricSettings(), n * Ts)
+    assert float(m["J"]) == pytest.approx(0.5**2 / n)  # tracking error 0; one u sample at u_max/2
+    assert float(m["control_peak_pct"]) == pytest.approx(50.0)
+    assert float(m["control_rms"]) == pytest.approx(5e-4 / np.sqrt(n))
+    # body force = spring ks d + ks_nl d^3 + A x5 (no velocity): acc = force / ms
+    d = 0.01
+    acc_step = (2.35e4 * d + 2.35e6 * d**3 + 3.35e-4 * 1e5) / 290.0
+    acc_rest = 3.35e-4 * 1e5 / 290.0
+    assert float(m["body_acc_peak"]) == pytest.approx(acc_step)
+    assert float(m["body_acc_rms"]) == pytest.approx(np.sqrt((5 * acc_step**2 + 5 * acc_rest**2) / n))
+    assert float(m["travel_max"]) == pytest.approx(0.01)
+    assert float(m["tyre_deflection_rms"]) == pytest.approx(0.01 * np.sqrt(0.5))
+    assert float(m["tyre_load_ratio_peak"]) == pytest.approx(1.9e5 * 0.01 / (330 * 9.81))
+    assert float(m["rise_time_s"]) == pytest.approx(0.0)  # an ideal step
+    assert float(m["overshoot_pct"]) == 0.0 and float(m["steady_state_error_pct"]) == 0.0
+    assert bool(m["meets_requirements"]) and int(m["n_saturated"]) == 2 and int(m["n_g_floor"]) == 0
