@@ -61,7 +61,8 @@ SOLVERS = {
     "heun": diffrax.Heun,
     "midpoint": diffrax.Midpoint,
     "ralston": diffrax.Ralston,
-    "rk4": RK4,
+    "rk4": RK4,  # inlined in `_advance` (same arithmetic)
+    "rk4_diffrax": RK4,  # the same tableau through diffrax's solver.step, for checking
     "tsit5": diffrax.Tsit5,
     "dopri5": diffrax.Dopri5,
     "dopri8": diffrax.Dopri8,

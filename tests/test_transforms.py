@@ -155,3 +155,11 @@ def test_divergence_is_a_status_not_an_exception():
     assert int(sol.status) == av.Status.TRAVEL_LIMIT
     assert 1250 < int(sol.k_fail) < 1400
     assert np.all(np.isfinite(np.asarray(sol.x)))
+
+
+def test_inlined_rk4_equals_diffrax_rk4():
+    """The default path inlines the RK4 step for speed; it must equal diffrax's solver.step."""
+    args = (av.PlantParams(), av.Bump(), av.OpenLoop(), REF)
+    a = av.simulate_jit(*args, av.Simulator(t_final=2.0, solver="rk4"))
+    b = av.simulate_jit(*args, av.Simulator(t_final=2.0, solver="rk4_diffrax"))
+    assert tree_close_scaled(a, b, rtol=1e-12)
