@@ -97,9 +97,7 @@ class Simulator(eqx.Module):
 
     def __check_init__(self):
         if not (self.t_final > 0 and self.Ts > 0 and self.t_final >= self.Ts):
-            raise ValueError(
-                f"sim: need t_final >= Ts > 0, got t_final={self.t_final}, Ts={self.Ts}"
-            )
+            raise ValueError(f"sim: need t_final >= Ts > 0, got t_final={self.t_final}, Ts={self.Ts}")
         if self.solver not in SOLVERS:
             raise ValueError(f"sim.solver must be one of {sorted(SOLVERS)}, got {self.solver!r}")
         if self.n_sub < 1:
@@ -212,7 +210,13 @@ def simulate(
     **Returns:** a `Solution`.
     """
     x0 = jnp.zeros(6) if x0 is None else jnp.asarray(x0, dtype=float)
-    cstate0 = controller.init(plant, sim.Ts)
+    body = loop_body(plant, road, controller, reference, sim)
+    carry, outs = jax.lax.scan(body, initial_carry(plant, controller, sim, x0), jnp.arange(sim.n_steps))
+    return to_solution(controller, sim, carry, outs)
+
+
+def loop_body(plant, road, controller, reference, sim):
+    """The scan body of one sample `k` (shared with the checkpointed loop of `avss_jax.tune`)."""
 
     def body(carry, k):
         x, cstate, status, k_fail = carry
@@ -248,12 +252,25 @@ def simulate(
         cstate_next = jax.tree.map(lambda a, b: b if a is b else jnp.where(alive, a, b), cstate_new, cstate)
         return (x_next, cstate_next, status_new, k_fail), (x, y, u_applied, w, r)
 
+    return body
+
+
+def initial_carry(plant, controller, sim, x0):
     n = sim.n_steps
-    carry0 = (x0, cstate0, jnp.asarray(Status.OK, dtype=jnp.int32), jnp.asarray(n, dtype=jnp.int32))
-    ks = jnp.arange(n)
-    (x_final, cfinal, status, k_fail), (xs, ys, us, ws, rs) = jax.lax.scan(body, carry0, ks)
+    return (
+        x0,
+        controller.init(plant, sim.Ts),
+        jnp.asarray(Status.OK, dtype=jnp.int32),
+        jnp.asarray(n, dtype=jnp.int32),
+    )
+
+
+def to_solution(controller, sim, carry, outs) -> Solution:
+    """Pack the final carry and the per-sample outputs `(x, y, u, w, r)` into a `Solution`."""
+    x_final, cfinal, status, k_fail = carry
+    xs, ys, us, ws, rs = outs
     return Solution(
-        t=ks * sim.Ts,
+        t=jnp.arange(sim.n_steps) * sim.Ts,
         x=xs,
         y=ys,
         u=us,

@@ -54,16 +54,14 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
-from .controllers import Measurement
 from .controllers.fbl import FBL, lie_derivatives
 from .experiment import evaluate
 from .metrics import MetricSettings, performance_index, step_metrics
 from .params import PlantParams
-from .plant import travel
 from .poles import PoleParam
 from .reference import Prefilter, StepSequence
 from .roads import AbstractRoad, Bump
-from .simulate import Simulator, Solution, Status, _advance
+from .simulate import Simulator, Solution, initial_carry, loop_body, to_solution
 
 AGGREGATES = ("mean", "softmax", "cvar")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
@@ -143,34 +141,7 @@ def rollout(
 ) -> Solution:
     """`simulate` with segment-wise `jax.checkpoint` (module docstring). Same arithmetic, same
     `Solution`; `x0` is the origin at rest."""
-    x0 = jnp.zeros(6)
-    cstate0 = controller.init(plant, sim.Ts)
-
-    def body(carry, k):  # identical to simulate()'s body
-        x, cstate, status, k_fail = carry
-        t = k * sim.Ts
-        y = travel(x)
-        w = road(t)
-        r = reference(t)
-        u, cstate_new = controller.step(cstate, t, Measurement(y=y, x=x, w=w), r)
-        alive = status == Status.OK
-        u_ok = jnp.isfinite(u)
-        u_applied = jnp.where(alive & u_ok, u, 0.0)
-        x_new, solver_ok = _advance(sim, x, t, (plant, road, u_applied))
-        finite = jnp.all(jnp.isfinite(x_new))
-        code = jnp.select(
-            [~u_ok, ~solver_ok, ~finite, jnp.abs(travel(x_new)) > sim.travel_limit],
-            [Status.CONTROLLER_FAILURE, Status.SOLVER_FAILURE, Status.NONFINITE, Status.TRAVEL_LIMIT],
-            Status.OK,
-        )
-        fail_now = alive & (code != Status.OK)
-        status_new = jnp.where(alive, code, status).astype(status.dtype)
-        k_fail = jnp.where(fail_now, k.astype(k_fail.dtype), k_fail)
-        keep = alive & finite & solver_ok & u_ok
-        x_next = jnp.where(keep, x_new, x)
-        cstate_next = jax.tree.map(lambda a, b: jnp.where(alive, a, b), cstate_new, cstate)
-        return (x_next, cstate_next, status_new, k_fail), (x, y, u_applied, w, r)
-
+    body = loop_body(plant, road, controller, reference, sim)
     n = sim.n_steps
     m = _segment_length(n, segment)
 
@@ -179,22 +150,9 @@ def rollout(
 
     if checkpoint:
         seg = jax.checkpoint(seg)
-    carry0 = (x0, cstate0, jnp.asarray(Status.OK, dtype=jnp.int32), jnp.asarray(n, dtype=jnp.int32))
     ks = jnp.arange(n).reshape(n // m, m)
-    (x_final, cfinal, status, k_fail), outs = jax.lax.scan(seg, carry0, ks)
-    xs, ys, us, ws, rs = (o.reshape(n, *o.shape[2:]) for o in outs)
-    return Solution(
-        t=jnp.arange(n) * sim.Ts,
-        x=xs,
-        y=ys,
-        u=us,
-        w=ws,
-        y_ref=rs,
-        x_final=x_final,
-        status=status,
-        k_fail=k_fail,
-        counters=controller.counters(cfinal),
-    )
+    carry, outs = jax.lax.scan(seg, initial_carry(plant, controller, sim, jnp.zeros(6)), ks)
+    return to_solution(controller, sim, carry, tuple(o.reshape(n, *o.shape[2:]) for o in outs))
 
 
 # -- smooth surrogates of the metrics ----------------------------------------------------------
