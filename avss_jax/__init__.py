@@ -9,6 +9,14 @@ from . import plant as plant  # noqa: E402
 from .controllers import AbstractController as AbstractController  # noqa: E402
 from .controllers import Measurement as Measurement  # noqa: E402
 from .controllers import OpenLoop as OpenLoop  # noqa: E402
+from .controllers.fbl import FBL as FBL  # noqa: E402
+from .controllers.fbl import lie_derivatives as lie_derivatives  # noqa: E402
+from .controllers.pid import PID as PID  # noqa: E402
+from .controllers.relay import Relay as Relay  # noqa: E402
+from .experiment import evaluate as evaluate  # noqa: E402
+from .experiment import evaluate_jit as evaluate_jit  # noqa: E402
+from .metrics import MetricSettings as MetricSettings  # noqa: E402
+from .metrics import compute_metrics as compute_metrics  # noqa: E402
 from .params import PlantParams as PlantParams  # noqa: E402
 from .reference import Prefilter as Prefilter  # noqa: E402
 from .reference import StepSequence as StepSequence  # noqa: E402
