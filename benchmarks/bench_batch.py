@@ -77,7 +77,9 @@ def run(quick: bool = True) -> dict:
     sizes = [1, 16, 256, 1024, 4096, 16384]  # 1024: issue 2's vmapped-batch figure
     # Quick mode skips the sizes that cost mostly compile time (each size is its own compile).
     plan = (
-        {"pid": sizes, "fbl": sizes} if not quick else {"pid": [1, 256, 1024, 4096, 16384], "fbl": [1, 256, 1024, 4096]}
+        {"pid": sizes, "fbl": sizes}
+        if not quick
+        else {"pid": [1, 256, 1024, 4096, 16384], "fbl": [1, 256, 1024, 4096]}
     )
     res = {n: _child(n, plan) for n in (1, 2)}
     rows, targets = [], []

@@ -246,8 +246,18 @@ def test_every_metric_on_a_hand_built_trajectory():
     r = jnp.where(t >= 0.5, 0.01, 0.0)
     u = jnp.zeros(n).at[3].set(5e-4)
     w = jnp.zeros(n)
-    sol = Solution(t=t, x=x, y=y, u=u, w=w, y_ref=r, x_final=x[-1], status=jnp.array(0),
-                   k_fail=jnp.array(n), counters={"n_saturated": jnp.array(2.0)})
+    sol = Solution(
+        t=t,
+        x=x,
+        y=y,
+        u=u,
+        w=w,
+        y_ref=r,
+        x_final=x[-1],
+        status=jnp.array(0),
+        k_fail=jnp.array(n),
+        counters={"n_saturated": jnp.array(2.0)},
+    )
     ref = av.StepSequence(times=(0.5,), levels=(0.01,))
     m = compute_metrics(sol, p, ref, MetricSettings(), n * Ts)
     assert float(m["J"]) == pytest.approx(0.5**2 / n)  # tracking error 0; one u sample at u_max/2
