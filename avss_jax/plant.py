@@ -133,9 +133,7 @@ def travel(x: Float[Array, "... 6"]) -> Float[Array, ...]:
     return x[..., 1] - x[..., 0]
 
 
-def outputs(
-    x: Float[Array, "n 6"], w: Float[Array, " n"], p: PlantParams
-) -> dict[str, Float[Array, " n"]]:
+def outputs(x: Float[Array, "n 6"], w: Float[Array, " n"], p: PlantParams) -> dict[str, Float[Array, " n"]]:
     """The signals users measure, for a trajectory `x` under road `w`.
 
     **Returns:** a dict with

@@ -46,9 +46,7 @@ class PID(AbstractController):
         Ts = state["Ts"]
         e = reference - measurement.y
         c = 2 * self.Td / Ts
-        ef = ((1 + c) * e + (1 - c) * state["e"] - (1 - self.alpha * c) * state["ef"]) / (
-            1 + self.alpha * c
-        )
+        ef = ((1 + c) * e + (1 - c) * state["e"] - (1 - self.alpha * c) * state["ef"]) / (1 + self.alpha * c)
         I_new = state["I"] + Ts / (2 * self.Ti) * (ef + state["ef"])
         u_raw = self.direction * self.Kp * (ef + I_new)
         if self.saturate:
