@@ -147,8 +147,7 @@ def test_shipped_models_run_reproducibly():
     with open("configs/paper.toml", "rb") as f:
         raw = tomllib.load(f)
     raw["controllers"] = [c for c in raw["controllers"] if c["kind"] == "nnfbl"]
-    if not raw["controllers"]:
-        pytest.skip("paper config has no nnfbl entries yet")
+    assert {c["name"] for c in raw["controllers"]} == {"nnfbl", "nnfbl_rich"}
     raw["sim"]["t_final"] = 0.7
     scen = build(resolve(raw))
     for ctrl in scen.controllers.values():
