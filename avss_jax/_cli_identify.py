@@ -38,7 +38,7 @@ import time
 
 import numpy as np
 
-from .cli import AtomicDir, UserError, read_config, to_jsonable
+from .cli import AtomicDir, UserError, add_config_args, read_config, to_jsonable
 
 IDENTIFY_SCHEMA = {
     "seed": (int, 0),
@@ -132,14 +132,11 @@ def resolve_identify(section: dict, u_max: float) -> dict:
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("identify", help="generate data, train an NNIOL model by LM, validate")
-    p.add_argument("config", help="TOML config file with [plant], [sim] and [identify]")
-    p.add_argument("--out", default="results/identify", help="output folder (default results/identify)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override a config value (repeatable), e.g. identify.max_iter=50",
+    add_config_args(
+        p,
+        "TOML config file with [plant], [sim] and [identify]",
+        "results/identify",
+        "e.g. identify.max_iter=50",
     )
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
 

@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from .cli import AtomicDir, UserError, read_config, write_toml
+from .cli import AtomicDir, UserError, add_config_args, read_config, write_toml
 
 
 def add_parser(subparsers):
@@ -41,14 +41,8 @@ def add_parser(subparsers):
         help="run every controller on every scenario of the config's [sweep] (resumable)",
         description=__doc__.splitlines()[0],
     )
-    p.add_argument("config", help="TOML config file with a [sweep] section")
-    p.add_argument("--out", default="results/sweep", help="output folder (default results/sweep)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override a config value (repeatable), as for `avss run` (sweep.n=100 too)",
+    add_config_args(
+        p, "TOML config file with a [sweep] section", "results/sweep", "as for `avss run` (sweep.n=100 too)"
     )
     p.add_argument(
         "--chunk-size", type=int, default=None, help="scenarios per chunk (overrides sweep.chunk_size)"

@@ -37,7 +37,7 @@ import time
 
 import numpy as np
 
-from .cli import AtomicDir, metrics_to_json, read_config, write_toml
+from .cli import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
 from .config import ConfigError, _check_value, build
 
 _SETTINGS_FLOATS = (
@@ -152,15 +152,7 @@ def resolve_tune(cfg: dict) -> dict:
 
 def add_parser(subparsers):
     p = subparsers.add_parser("tune", help="retune an FBL controller's poles by gradient descent")
-    p.add_argument("config", help="TOML config file with a [tune] section")
-    p.add_argument("--out", default="results/tune", help="output folder (default results/tune)")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="SECTION.KEY=VALUE",
-        help="override a config value (repeatable)",
-    )
+    add_config_args(p, "TOML config file with a [tune] section", "results/tune")
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress on stderr")
 
 

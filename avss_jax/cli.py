@@ -167,19 +167,24 @@ def _fmt(v):
 COMMANDS = {"run": cmd_run}
 
 
-def make_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="avss", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("run", help="run a config's scenario for each of its controllers")
-    p.add_argument("config", help="TOML config file")
-    p.add_argument("--out", default="results/run", help="output folder (default results/run)")
+def add_config_args(p, config_help: str, default_out: str, set_note: str = "") -> None:
+    """The `CONFIG --out DIR --set SECTION.KEY=VALUE` arguments every subcommand shares."""
+    p.add_argument("config", help=config_help)
+    p.add_argument("--out", default=default_out, help=f"output folder (default {default_out})")
     p.add_argument(
         "--set",
         action="append",
         default=[],
         metavar="SECTION.KEY=VALUE",
-        help="override a config value (repeatable); controllers.NAME.KEY for controllers",
+        help="override a config value (repeatable)" + (f"; {set_note}" if set_note else ""),
     )
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="avss", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("run", help="run a config's scenario for each of its controllers")
+    add_config_args(p, "TOML config file", "results/run", "controllers.NAME.KEY for controllers")
     for name, module in _plugins().items():
         module.add_parser(sub)
         COMMANDS[name] = module.run
