@@ -64,10 +64,15 @@ class Prefilter(eqx.Module):
         A = jnp.zeros((4, 4)).at[0, 1].set(1).at[1, 2].set(1).at[2, 3].set(1)
         A = A.at[3].set(-a[::-1])
         B = jnp.zeros(4).at[3].set(a[3])
-        # Exact ZOH discretisation via the augmented exponential.
-        M = jnp.zeros((5, 5)).at[:4, :4].set(A).at[:4, 4].set(B)
-        E = jax.scipy.linalg.expm(M * Ts)
-        return A, B, E[:4, :4], E[:4, 4]
+        # Exact ZOH discretisation in closed form, with no matrix exponential (whose batched LU
+        # deadlocks XLA's CPU runtime when several host devices run at once). A has the single
+        # eigenvalue -p, so N = A + p I is nilpotent (Cayley-Hamilton: N^4 = 0) and
+        # e^{A Ts} = e^{-p Ts} (I + Ts N + Ts^2 N^2 / 2 + Ts^3 N^3 / 6). A held input r has the
+        # equilibrium z = r e_1 (unit DC gain), so z_{k+1} - r e_1 = Ad (z_k - r e_1): Bd = (I - Ad) e_1.
+        N = A + self.pole * jnp.eye(4)
+        N2 = N @ N
+        Ad = jnp.exp(-self.pole * Ts) * (jnp.eye(4) + Ts * N + (Ts**2 / 2) * N2 + (Ts**3 / 6) * (N2 @ N))
+        return A, B, Ad, jnp.eye(4)[:, 0] - Ad[:, 0]
 
     def derivatives(self, z: Float[Array, " 4"], r: Float[Array, ""], A, B) -> Float[Array, " 5"]:
         """`[r_f, r_f', r_f'', r_f''', r_f'''']` at state `z` with input `r`."""

@@ -153,6 +153,21 @@ def test_guards_act_are_counted_and_unguarded_singularity_is_flagged():
     assert np.all(np.isfinite(np.asarray(sol.x)))  # frozen at the last finite state, no NaN
 
 
+@pytest.mark.parametrize("pole,Ts", [(10.0, 1e-3), (60.0, 1e-4), (60.0, 1e-3), (300.0, 1e-3), (2000.0, 1e-3)])
+def test_prefilter_closed_form_matches_scipy_expm(pole, Ts):
+    """The closed-form ZOH discretisation equals SciPy's expm of the augmented matrix, with the
+    k-th state scaled by pole^k (the states are r_f and its derivatives)."""
+    from scipy.linalg import expm
+
+    A, B, Ad, Bd = (np.asarray(m) for m in Prefilter(pole).matrices(Ts))
+    M = np.zeros((5, 5))
+    M[:4, :4], M[:4, 4] = A, B
+    E = expm(M * Ts)
+    d = pole ** np.arange(4.0)
+    np.testing.assert_allclose(Ad * d / d[:, None], E[:4, :4] * d / d[:, None], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(Bd / d, E[:4, 4] / d, rtol=0, atol=1e-13)
+
+
 def test_prefilter_derivatives_and_dc_gain():
     pf = Prefilter(50.0)
     A, B, Ad, Bd = pf.matrices(1e-3)
