@@ -11,8 +11,8 @@ Writes into `DIR`:
   `--set` keys), `controller`, every metric of `metrics.json` (same names) and `status` (its
   name). Floats are written with `repr` (they round-trip exactly; `--set key=VALUE` with the
   printed value reproduces the scenario), non-finite ones as `inf`/`nan`.
-- `sweep_columns.npz`: the same table column-wise (NumPy `.npz`, one array per column), for large
-  sweeps: `np.load(path)["J"]`.
+- `sweep.parquet`: the same table in Apache Parquet (pyarrow; columnar and compressed), for large
+  sweeps: `pyarrow.parquet.read_table(path)`, `pandas.read_parquet(path)`, polars or DuckDB.
 - `summary.json`: per controller, the worst case, percentiles and failure counts
   (`avss_jax.sweep.summarize`); `sweep_info.json`: devices, chunk timings and reuse.
 - `config.toml`: the resolved config; `figures/`: heatmaps, distributions, side by side.
@@ -171,6 +171,13 @@ def write_csv(path: str, cols: dict) -> None:
             w.writerow([_cell(v) for v in row])
 
 
+def write_parquet(path: str, cols: dict) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({n: np.asarray(v) for n, v in cols.items()}), path)
+
+
 def _fmt_s(s: float) -> str:
     s = max(0.0, s)
     return f"{s:.0f}s" if s < 60 else f"{int(s // 60)}m{int(s % 60):02d}s"
@@ -279,7 +286,7 @@ def run(args) -> int:
     with AtomicDir(out) as tmp:
         write_toml(os.path.join(tmp, "config.toml"), cfg)
         write_csv(os.path.join(tmp, "sweep.csv"), cols)
-        np.savez(os.path.join(tmp, "sweep_columns.npz"), **cols)
+        write_parquet(os.path.join(tmp, "sweep.parquet"), cols)
         with open(os.path.join(tmp, "summary.json"), "w") as f:
             json.dump(summary, f, indent=2)
         with open(os.path.join(tmp, "sweep_info.json"), "w") as f:
@@ -297,5 +304,5 @@ def run(args) -> int:
             f"{name:>12s}: J median {p50}, worst {worst}; meets requirements "
             f"{d['n_meets_requirements']}/{d['n']}; failures: {fails}"
         )
-    print(f"[avss sweep] wrote {args.out}/ (sweep.csv, sweep_columns.npz, summary.json, figures/)")
+    print(f"[avss sweep] wrote {args.out}/ (sweep.csv, sweep.parquet, summary.json, figures/)")
     return 0

@@ -18,6 +18,7 @@ import textwrap
 
 import jax
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import tomli_w
 
@@ -227,9 +228,7 @@ def test_killed_then_resumed_equals_uninterrupted(ref, tmp_path, capsys):
     assert "chunk 2/2: stored file not trusted (unreadable" in err
     for f in ("sweep.csv", "summary.json"):
         assert (out / f).read_bytes() == (out1 / f).read_bytes(), f
-    np.testing.assert_equal(
-        dict(np.load(out / "sweep_columns.npz")), dict(np.load(out1 / "sweep_columns.npz"))
-    )
+    assert pq.read_table(out / "sweep.parquet").equals(pq.read_table(out1 / "sweep.parquet"))
     info = json.loads((out / "sweep_info.json").read_text())
     assert (info["chunks_reused"], info["chunks_computed"]) == (1, 1)
     # a third run computes nothing and writes the same table
@@ -380,5 +379,7 @@ def test_shipped_configs_smoke(name, n, sets, tmp_path):
     figs = sorted(os.listdir(out / "figures"))
     assert "distributions.png" in figs and "side_by_side.png" in figs
     assert ("heatmap_J.png" in figs) == (name != "sweep_mass")
-    assert set(np.load(out / "sweep_columns.npz").files) == set(rows[0])
+    table = pq.read_table(out / "sweep.parquet")
+    assert table.column_names == list(rows[0]) and table.num_rows == len(rows)
+    np.testing.assert_array_equal(table.column("J").to_numpy(), [float(r["J"]) for r in rows])
     assert {r["status"] for r in rows} <= set(STATUS_NAMES.values())
