@@ -7,7 +7,8 @@ chunk (batch) sizes 1 .. 16384, on 1 vs 2 host devices, and the peak memory and 
 - **Throughput.** `configs/sweep_random.toml` (PID and exact FBL, 7 random parameters), planned
   with `chunk_size = B`; each device count runs in its own subprocess with
   `XLA_FLAGS=--xla_force_host_platform_device_count=N` (the chunk is sharded over a 1-D mesh by
-  `ChunkRunner`). Per size: the first chunk (compile + run) and the median of the next ones
+  `ChunkRunner`). Sizes 1, 16, 256, 1024, 4096, 16384 (full) or 1, 256, 4096 (quick). Per size:
+  the first chunk (compile + run) and the median of the next ones
   (steady state); runs/s = B x 2 controllers / steady chunk time. The horizon is shortened (1 s
   full, 0.2 s quick) so that a 16384-scenario chunk fits in memory: a chunk keeps its whole
   trajectories (about 1 MB per scenario at the 5 s horizon); runs/s scale as 1/horizon.
@@ -116,7 +117,7 @@ def memory_100k(t_final: float, n: int = 100_000, chunk_size: int = 256) -> dict
 
 def run(quick: bool = True) -> dict:
     if quick:
-        sizes, t_final, repeats, t_mem = [1, 256], 0.2, 2, 0.05
+        sizes, t_final, repeats, t_mem = [1, 256, 4096], 0.2, 2, 0.05
     else:
         sizes, t_final, repeats, t_mem = [1, 16, 256, 1024, 4096, 16384], 1.0, 3, 5.0
     res = {nd: throughput(nd, sizes, t_final, repeats) for nd in (1, 2)}

@@ -170,7 +170,14 @@ def test_two_devices_same_table_and_sharded(ref, tmp_path):
         plan = S.plan_sweep(cli.read_config({cfg_path!r}))
         runner = S.ChunkRunner(plan)
         a = runner(plan.chunk(1))["raw"]["J"]  # the padded last chunk
+        # A chunk of 4096 (2048 per device): a batched LAPACK call in the loop set-up (the old
+        # prefilter expm) deadlocked XLA's CPU runtime here, both pool threads waiting.
+        big_cfg = cli.read_config({os.path.join(ROOT, "configs", "sweep_random.toml")!r},
+                                  ["sweep.n=4096", "sim.t_final=0.01"])
+        big = S.plan_sweep(big_cfg, 4096)
+        n_big = len(S.ChunkRunner.host(S.ChunkRunner(big)(big.chunk(0)), 4096)[big.controllers[0]]["J"])
         print(json.dumps({{
+            "n_big": n_big,
             "rc": rc,
             "devices": len(a.sharding.device_set),
             "spec": str(a.sharding.spec),
@@ -180,11 +187,11 @@ def test_two_devices_same_table_and_sharded(ref, tmp_path):
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     p = subprocess.run(
-        [sys.executable, "-c", script], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", script], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300
     )
     assert p.returncode == 0, p.stderr[-3000:]
     info = json.loads(p.stdout.strip().splitlines()[-1])
-    assert info["rc"] == 0
+    assert info["rc"] == 0 and info["n_big"] == 4096
     assert info["devices"] == 2 and info["shards"] == [[0, 2], [1, 2]]
     assert "batch" in info["spec"]
     assert json.loads((out2 / "sweep_info.json").read_text())["n_devices"] == 2
