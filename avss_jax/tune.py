@@ -61,7 +61,7 @@ from .params import PlantParams
 from .poles import PoleParam
 from .reference import Prefilter, StepSequence
 from .roads import AbstractRoad, Bump
-from .simulate import Simulator, Solution, initial_carry, loop_body, to_solution
+from .simulate import Simulator, Solution, initial_carry, loop_body, scan_inputs, to_solution
 
 AGGREGATES = ("mean", "softmax", "cvar")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
@@ -150,9 +150,10 @@ def rollout(
 
     if checkpoint:
         seg = jax.checkpoint(seg)
-    ks = jnp.arange(n).reshape(n // m, m)
-    carry, outs = jax.lax.scan(seg, initial_carry(plant, controller, sim, jnp.zeros(6)), ks)
-    return to_solution(controller, sim, carry, tuple(o.reshape(n, *o.shape[2:]) for o in outs))
+    ks, rs = scan_inputs(reference, sim)
+    xs = (ks.reshape(n // m, m), rs.reshape(n // m, m))
+    carry, outs = jax.lax.scan(seg, initial_carry(plant, controller, sim, jnp.zeros(6)), xs)
+    return to_solution(controller, road, sim, carry, tuple(o.reshape(n, *o.shape[2:]) for o in outs), rs)
 
 
 # -- smooth surrogates of the metrics ----------------------------------------------------------
