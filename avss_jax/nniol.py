@@ -492,6 +492,6 @@ def fit_nniol(
         data,
         filter_spec=nniol_filter_spec(skeleton),
         max_iter=max_iter,
-        **lm_kwargs,
+        **{"jacobian": "rows", **lm_kwargs},  # NNIOL residuals are row-separable
     )
     return result.best.params, result

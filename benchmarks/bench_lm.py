@@ -2,9 +2,11 @@
 
 Workload: Table 3 networks (n_af = n_bf = 2, n_ag = n_bg = 1, 5/3 tanh units), 5000 samples at
 Ts = 1 ms from `configs/identify.toml`'s closed-loop data, 500 LM iterations, one seeded
-initialisation shared by both. SciPy gets the same residual function (jitted) and its Jacobian
-(jitted `jacfwd`) through host callbacks. Reports wall time (after compilation) and final cost
-`0.5 mean(r^2)`, and whether marq's cost is within 5 % of SciPy's (issue 4).
+initialisation shared by both. marq runs with the row-by-row Jacobian (`jacobian="rows"`, what
+`avss identify` uses) and, for comparison, with `jax.jacfwd`; SciPy gets the same residual
+function and the same row Jacobian (jitted) through host callbacks and up to 8 function
+evaluations per marq iteration. Reports wall time (median after compilation) and final cost
+`0.5 mean(r^2)`, against the issue 7 targets (<= 1 s, >= 1.4x SciPy, cost <= 1.05x SciPy's).
 
     python -m benchmarks.bench_lm [--quick]
 """
@@ -36,6 +38,8 @@ from avss_jax.nniol import (
 from avss_jax.params import PlantParams
 from avss_jax.reference import StepSequence
 
+from . import target, timed
+
 
 def _data(n: int):
     s = {k: v for k, (_, v) in IDENTIFY_SCHEMA.items()}
@@ -49,7 +53,8 @@ def _data(n: int):
 
 
 def run(quick: bool = False) -> dict:
-    n, iters = (1000, 100) if quick else (5000, 500)
+    """The Table 3 workload in both modes (quick: fewer repeats of marq)."""
+    n, iters = 5000, 500
     y, u = _data(n)
     (yt, ut), _ = split(y, u, 0.999)
     structure = NNIOLStructure()
@@ -57,21 +62,26 @@ def run(quick: bool = False) -> dict:
     data = make_regressors(yt, ut, structure)
     spec = nniol_filter_spec(model0)
     kw = dict(max_iter=iters, cost_tol=0.0, grad_tol=0.0, step_tol=0.0, lambda_max=jnp.inf, filter_spec=spec)
-    res = levenberg_marquardt(nniol_residuals, model0, data, **kw)
-    jax.block_until_ready(res.cost)  # compile
-    t0 = time.perf_counter()
-    res = levenberg_marquardt(nniol_residuals, model0, data, **kw)
-    jax.block_until_ready(res.cost)
-    t_marq = time.perf_counter() - t0
+    marq, res = {}, {}
+    for jacobian in ("rows", "fwd"):  # "rows" is what `avss identify` uses
+
+        def fit(jacobian=jacobian):
+            out = levenberg_marquardt(nniol_residuals, model0, data, jacobian=jacobian, **kw)
+            jax.block_until_ready(out.cost)
+            return out
+
+        compile_s = timed(fit, 1)["median"]
+        marq[jacobian] = {"compile_s": compile_s, **timed(fit, 3 if quick else 5)}
+        res[jacobian] = fit()
 
     dyn, static = eqx.partition(model0, spec)
     theta0, unravel = jax.flatten_util.ravel_pytree(dyn)
 
-    @jax.jit
-    def resid(theta):
-        return nniol_residuals(eqx.combine(unravel(theta), static), data)
+    def row(theta, d):
+        return nniol_residuals(eqx.combine(unravel(theta), static), jax.tree.map(lambda x: x[None], d))[0]
 
-    jac = jax.jit(jax.jacfwd(resid))
+    resid = jax.jit(lambda th: jax.vmap(row, (None, 0))(th, data))
+    jac = jax.jit(lambda th: jax.vmap(jax.grad(row), (None, 0))(th, data))  # the same row Jacobian
     resid(theta0).block_until_ready()
     jac(theta0).block_until_ready()
     t0 = time.perf_counter()
@@ -88,19 +98,36 @@ def run(quick: bool = False) -> dict:
     t_scipy = time.perf_counter() - t0
     m = data[0].shape[0]
     cost_scipy = float(np.sum(sp.fun**2) / (2 * m))
-    cost_marq = float(res.cost)
-    out = {
-        "workload": f"NNIOL Table 3, {m} regressors, {theta0.shape[0]} weights, {iters} LM iterations",
-        "marq": {"wall_s": t_marq, "cost": cost_marq, "n_iter": int(res.n_iter)},
+    cost = {k: float(r.cost) for k, r in res.items()}
+    t_marq = marq["rows"]["median"]
+    ratio = cost["rows"] / cost_scipy
+    workload = f"NNIOL Table 3, {m} regressors, {theta0.shape[0]} weights, {iters} LM iterations"
+    rows = [
+        ("c/lm", "marq, row Jacobian (s)", f"{t_marq:.3f}",
+         f"[{marq['rows']['min']:.3f}, {marq['rows']['max']:.3f}]; "
+         f"compile {marq['rows']['compile_s']:.1f} s; "
+         f"cost {cost['rows']:.4e}; {workload}"),
+        ("c/lm", "marq, jacfwd (s)", f"{marq['fwd']['median']:.3f}", f"cost {cost['fwd']:.4e}"),
+        ("c/lm", "scipy lm (s)", f"{t_scipy:.2f}",
+         f"x{t_scipy / t_marq:.1f} vs marq; cost {cost_scipy:.4e} ({sp.nfev} nfev, {sp.njev} njev); "
+         f"marq/scipy cost {ratio:.4f}"),
+    ]  # fmt: skip
+    targets = [
+        target("c.lm.wall_s", t_marq, 1.0, higher_is_better=False),
+        target("c.lm.speedup_vs_scipy_lm", t_scipy / t_marq, 1.4),
+        target("c.lm.cost_ratio_vs_scipy_lm", ratio, 1.05, higher_is_better=False),
+    ]
+    raw = {
+        "workload": workload,
+        "marq": {k: {**marq[k], "cost": cost[k], "n_iter": int(res[k].n_iter)} for k in marq},
         "scipy_lm": {"wall_s": t_scipy, "cost": cost_scipy, "nfev": int(sp.nfev), "njev": int(sp.njev or 0)},
-        "cost_ratio_marq_over_scipy": cost_marq / cost_scipy,
-        "within_5pct": bool(cost_marq <= 1.05 * cost_scipy),
+        "cost_ratio_marq_over_scipy": ratio,
         "speedup": t_scipy / t_marq,
     }
-    return out
+    return {"rows": rows, "targets": targets, "raw": raw}
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
-    print(json.dumps(run(p.parse_args().quick), indent=2))
+    print(json.dumps(run(p.parse_args().quick), indent=2, default=str))

@@ -272,3 +272,20 @@ def test_one_step_jit_matches_eager():
     again = lm_step(_exp_fit, state, params, (t, y), weight_decay=1e-3)
     np.testing.assert_allclose(again.theta, jitted.theta, rtol=1e-10, atol=1e-14)
     assert set(to_params(jitted)) == {"a", "b", "c"}
+
+
+def test_row_jacobian_equals_jacfwd(problem, lm_result):
+    """`jacobian="rows"` (per-row reverse mode, what NNIOL training uses) gives jacfwd's Jacobian
+    to rounding, so the same iterates; a bad mode name is a clear error."""
+    kw = dict(filter_spec=problem["spec"])
+    s_fwd, _, _ = lm_init(nniol_residuals, problem["model0"], problem["data"], **kw)
+    s_rows, _, _ = lm_init(nniol_residuals, problem["model0"], problem["data"], jacobian="rows", **kw)
+    np.testing.assert_allclose(s_rows.residual, s_fwd.residual, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(s_rows.jac, s_fwd.jac, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(s_fwd.jac))))
+    rows = levenberg_marquardt(
+        nniol_residuals, problem["model0"], problem["data"], max_iter=300, jacobian="rows", **kw
+    )
+    assert int(rows.n_iter) == int(lm_result.n_iter)
+    np.testing.assert_allclose(float(rows.cost), float(lm_result.cost), rtol=1e-6)
+    with pytest.raises(ValueError, match="jacobian"):
+        lm_init(nniol_residuals, problem["model0"], problem["data"], jacobian="rev", **kw)
