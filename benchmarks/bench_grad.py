@@ -28,7 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import peak_rss_mb, timed
+from . import peak_rss_mb, target, timed
 
 
 def _problem(t_final: float, n: int = 1):
@@ -104,7 +104,11 @@ def run(quick: bool = True, reverse: bool = False) -> dict:
                 rows.append(("grad", f"XLA memory {label}, batch {n}", f"{mem['total_mib']:.1f} MiB", ""))
     rows.append(("grad", "forward run", f"{raw['forward_s']['median'] * 1e3:.1f} ms", "median"))
     rows.append(("grad", "peak RSS (process)", f"{raw['peak_rss_mib']:.0f} MiB", ""))
-    return {"rows": rows, "raw": raw}
+    targets = [target("d.grad_forward_over_forward_run", raw["grad_forward_over_forward"], 4.0, False)]
+    mem = raw.get("grad_forward_memory_b256", {})
+    if "total_mib" in mem:
+        targets.append(target("d.grad_memory_batch256_mib", mem["total_mib"], 2048.0, False))
+    return {"rows": rows, "targets": targets, "raw": raw}
 
 
 def main(argv=None) -> int:
