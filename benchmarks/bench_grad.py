@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 
 import equinox as eqx
@@ -42,6 +43,10 @@ def _problem(t_final: float, n: int = 1):
     plants, roads, _ = make_scenarios(sc.plant, sc.road, V=V)
     prob = Problem(param, sc.controllers["fbl"], plants, roads, sc.reference, sc.sim, sc.metrics)
     return prob, param.from_poles([-60.0, -60.0, -69.0, -69.0])
+
+
+def _stats(ts) -> dict:
+    return {"median": statistics.median(ts), "min": min(ts), "max": max(ts), "n": len(ts)}
 
 
 def _memory(compiled) -> dict:
@@ -71,10 +76,14 @@ def run(quick: bool = True, reverse: bool = False) -> dict:
     c_fwd = fwd.lower(theta, prob).compile() if hasattr(fwd, "lower") else None
     raw["forward_compile_s"] = time.perf_counter() - t0
     jax.block_until_ready(fwd(theta, prob))
-    reps = 5 if quick else 10
-    raw["forward_s"] = timed(lambda: jax.block_until_ready(fwd(theta, prob)), reps)
     if c_fwd is not None:
         raw["forward_memory"] = _memory(c_fwd)
+    # Forward and gradient calls alternate, and the ratio is the median of the per-pair ratios:
+    # on this shared machine the speed drifts by 2x over a minute, which separate blocks of
+    # repeats turn into a 2x error on the ratio.
+    reps = 15 if quick else 30
+    fwd_call = lambda: jax.block_until_ready(fwd(theta, prob))  # noqa: E731
+    fwd_times = []
     for mode in modes:
         s = TuneSettings(gradient=mode)
         g = eqx.filter_jit(lambda th, p, s=s: value_and_grad(th, p, s))
@@ -82,11 +91,18 @@ def run(quick: bool = True, reverse: bool = False) -> dict:
         c = g.lower(theta, prob).compile()
         raw[f"grad_{mode}_compile_s"] = time.perf_counter() - t0
         jax.block_until_ready(g(theta, prob))
-        raw[f"grad_{mode}_s"] = timed(lambda: jax.block_until_ready(g(theta, prob)), reps)
+        pairs = [
+            (timed(fwd_call, 1)["median"], timed(lambda: jax.block_until_ready(g(theta, prob)), 1)["median"])
+            for _ in range(reps)
+        ]
+        fwd_times += [a for a, _ in pairs]
+        raw[f"grad_{mode}_s"] = _stats([b for _, b in pairs])
         raw[f"grad_{mode}_memory"] = _memory(c)
-        ratio = raw[f"grad_{mode}_s"]["median"] / raw["forward_s"]["median"]
+        ratio = statistics.median(b / a for a, b in pairs)
         raw[f"grad_{mode}_over_forward"] = ratio
-        rows.append(("grad", f"{mode} gradient / forward", f"{ratio:.2f}x", f"{t_final} s horizon"))
+        rows.append(("grad", f"{mode} gradient / forward", f"{ratio:.2f}x",
+                     f"{t_final} s horizon; median of {reps} interleaved pairs"))  # fmt: skip
+    raw["forward_s"] = _stats(fwd_times)
     # memory of a batch of 256 (compiled only)
     big, theta = _problem(t_final, 256)
     t0 = time.perf_counter()
