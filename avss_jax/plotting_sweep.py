@@ -124,6 +124,8 @@ def heatmap(cols, plan, metric, label, path):
             ax.plot(x[failed], y[failed], "kx", ms=5, label="run failed")
             ax.set(xlabel=kx, ylabel=ky)
         ax.set_title(name, fontsize=10)
+    for ax in axes[0][1:]:
+        ax.set_ylabel("")  # the panels share the y key; a label between them overlaps
     if mappable is not None:
         fig.colorbar(mappable, ax=axes[0].tolist(), label=label, shrink=0.9)
     fig.suptitle(f"{label} over {kx} x {ky}", fontsize=10)
@@ -152,6 +154,8 @@ def pass_fail_heatmap(cols, plan, path):
             im = ax.scatter(cols[kx][sel], cols[ky][sel], c=code, s=9, cmap=PASS_CMAP, vmin=-0.5, vmax=2.5)
             ax.set(xlabel=kx, ylabel=ky)
         ax.set_title(f"{name}: {int((code == 2).sum())}/{code.size} pass", fontsize=10)
+    for ax in axes[0][1:]:
+        ax.set_ylabel("")
     if plan.spec.mode == "grid" and len(plan.keys) > 2:
         fig.colorbar(im, ax=axes[0].tolist(), label="fraction meeting requirements (x: a run failed)")
     else:
@@ -212,17 +216,22 @@ def distributions(cols, plan, path):
             continue
         log = metric == "J" and allv.min() > 0 and allv.max() / allv.min() > 50
         lo, hi = allv.min(), allv.max()
-        if hi <= lo:
-            hi = lo + max(abs(lo) * 1e-6, 1e-12)
+        if hi - lo <= 1e-9 * max(abs(hi), 1e-300):  # one value (e.g. every run at the rail)
+            pad = max(abs(lo) * 1e-3, 1e-12)
+            lo, hi = lo - pad, hi + pad
         bins = np.geomspace(lo, hi, 40) if log else np.linspace(lo, hi, 40)
         for name, d in zip(names, data):
             if d.size:
                 ax.hist(d, bins=bins, histtype="step", lw=1.4, label=f"{name} (n={d.size})")
         if log:
             ax.set_xscale("log")
+        else:
+            ax.ticklabel_format(axis="x", useOffset=False)
         ax.set(xlabel=label, ylabel="runs")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
+    for ax in axes.flat[len(DIST_METRICS) : -1]:
+        ax.set_visible(False)
     ax = axes.flat[-1]
     statuses = sorted(set(cols["status"].tolist()) | {"ok"})
     width = 0.8 / len(names)
@@ -259,6 +268,7 @@ def side_by_side(cols, plan, path):
             ax.plot([v.min(), v.max()], [v.min(), v.max()], "k--", lw=0.8)
             ax.set_xscale("log")
             ax.set_yscale("log")
+            ax.tick_params(axis="x", which="both", labelrotation=30, labelsize=7)
         ax.set(xlabel=f"J of {ref}", ylabel="J of the other controller", title="same scenarios")
         ax.legend(fontsize=8)
     else:
