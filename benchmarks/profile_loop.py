@@ -1,0 +1,60 @@
+"""Per-kernel profile of the vmapped closed loop (the profile behind the README's "gaps").
+
+    XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true python -m benchmarks.profile_loop pid 1024
+
+Runs the workload-b closed loop (`bench_trajectory.scenario`, J per sprung mass) for a batch of
+`B` on a 0.5 s horizon under `jax.profiler.trace`, then prints the XLA kernels (thunks) by total
+time: the `while` is the whole loop, the fusions inside it are the per-step kernels.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import glob
+import gzip
+import json
+import sys
+import tempfile
+
+import jax
+import jax.numpy as jnp
+
+import avss_jax as av
+
+from .bench_trajectory import scenario
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    name, B = (list(argv) + ["pid", "1024"][len(argv) :])[:2]
+    plant, road, ref, _, ctrls = scenario()
+    c, sim = ctrls[name], av.Simulator(t_final=0.5)
+
+    def one(ms):
+        p = dataclasses.replace(plant, ms=ms)
+        cc = c if name == "pid" else dataclasses.replace(c, model=p.smoothed())
+        s = av.simulate(p, road, cc, ref, sim)
+        return jnp.mean(((s.y - s.y_ref) / 0.1) ** 2 + (s.u / p.u_max) ** 2), s.status
+
+    f = jax.jit(jax.vmap(one))
+    ms = jnp.linspace(250.0, 330.0, int(B))
+    jax.block_until_ready(f(ms))
+    with tempfile.TemporaryDirectory() as d:
+        with jax.profiler.trace(d, create_perfetto_trace=True):
+            jax.block_until_ready(f(ms))
+        events = json.load(gzip.open(glob.glob(f"{d}/**/*.trace.json.gz", recursive=True)[0]))
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    agg = collections.defaultdict(lambda: [0, 0.0])
+    for e in events:
+        if e.get("ph") == "X" and not e["name"].startswith(("$", "ThunkExecutor", "end:")):
+            agg[e["name"]][0] += 1
+            agg[e["name"]][1] += e.get("dur", 0)
+    print(f"{name}, batch {B}, {sim.n_steps} steps: kernel, calls, total ms")
+    for k, (n, us) in sorted(agg.items(), key=lambda kv: -kv[1][1])[:25]:
+        print(f"{us / 1e3:9.1f} ms {n:7d}  {k[:90]}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
