@@ -57,8 +57,15 @@ _SETTINGS_FLOATS = (
     "softmax_temperature",
     "cvar_alpha",
     "eps_v",
+    "rise_target",
+    "overshoot_target",
 )
-_NONNEG = tuple(k for k in _SETTINGS_FLOATS if k.startswith("w_")) + ("model_pole", "s_min")
+_NONNEG = tuple(k for k in _SETTINGS_FLOATS if k.startswith("w_")) + (
+    "model_pole",
+    "s_min",
+    "rise_target",
+    "overshoot_target",
+)
 TUNE_SCHEMA = {
     "controller": (str, None),
     "factors": ("strs", ["pair", "pair"]),
@@ -70,6 +77,14 @@ TUNE_SCHEMA = {
     "aggregate": (str, "mean"),
     "gradient": (str, "forward"),
     "segment": (int, 0),
+    "schedule": (str, "cosine"),
+    "patience": (int, 0),
+    "prefilter": (bool, True),
+    "members": (int, 1),
+    "jitter_t_start": (float, 0.005),
+    "jitter_V": (float, 0.01),
+    "validate_members": (int, 8),
+    "seed": (int, 0),
     "scenarios": ("grid", {}),
     "holdout": ("grid", {}),
     **{k: (float, None) for k in _SETTINGS_FLOATS},
@@ -101,7 +116,7 @@ def resolve_tune(cfg: dict) -> dict:
     """Validate `cfg["tune"]` strictly and fill in defaults. Raises `ConfigError` naming
     `tune.<key>`."""
     from .poles import FACTORS
-    from .tune import AGGREGATES, OPTIMIZERS
+    from .tune import AGGREGATES, OPTIMIZERS, SCHEDULES
 
     raw = cfg.get("tune", {})
     if not isinstance(raw, dict):
@@ -137,8 +152,17 @@ def resolve_tune(cfg: dict) -> dict:
         raise ConfigError(f"tune.aggregate: must be one of {', '.join(AGGREGATES)}")
     if t["gradient"] not in ("forward", "reverse"):
         raise ConfigError("tune.gradient: must be 'forward' or 'reverse'")
-    if t["segment"] < 0:
-        raise ConfigError(f"tune.segment: must be >= 0, got {t['segment']}")
+    for k in ("segment", "patience", "seed"):
+        if t[k] < 0:
+            raise ConfigError(f"tune.{k}: must be >= 0, got {t[k]}")
+    for k in ("members", "validate_members"):
+        if not 0 <= t[k] <= 64 or (k == "members" and t[k] < 1):
+            raise ConfigError(f"tune.{k}: must be in {0 if k != 'members' else 1}..64, got {t[k]}")
+    for k in ("jitter_t_start", "jitter_V", "clip"):
+        if t[k] < 0:
+            raise ConfigError(f"tune.{k}: must be >= 0, got {t[k]}")
+    if t["schedule"] not in SCHEDULES:
+        raise ConfigError(f"tune.schedule: must be one of {', '.join(SCHEDULES)}")
     for k in _SETTINGS_FLOATS:
         if k in t and (t[k] < 0 if k in _NONNEG else t[k] <= 0):
             raise ConfigError(f"tune.{k}: must be {'>= 0' if k in _NONNEG else '> 0'}")
@@ -187,7 +211,18 @@ def run(args) -> int:
 
     from .plotting import control_figure, travel_figure
     from .poles import PoleParam
-    from .tune import Problem, TuneSettings, evaluate_set, make_optimizer, make_scenarios, trajectory, tune
+    from .tune import (
+        Problem,
+        TuneSettings,
+        Validation,
+        evaluate_set,
+        jitter,
+        make_optimizer,
+        make_scenarios,
+        trajectory,
+        tune,
+        validate,
+    )
 
     cfg = read_config(args.config, args.set)
     t = resolve_tune(cfg)
@@ -195,10 +230,6 @@ def run(args) -> int:
     cdict = next(c for c in cfg["controllers"] if c["name"] == t["controller"])
     ctrl = scen.controllers[t["controller"]]
     param = PoleParam(tuple(t["factors"]), s_max=t["s_max"] or None, Ts=scen.sim.Ts)
-    try:
-        theta0 = param.from_poles(cdict["poles"])
-    except ValueError as e:
-        raise ConfigError(f"tune.factors: the starting poles do not fit: {e}") from None
     settings = TuneSettings(
         **{k: t[k] for k in _SETTINGS_FLOATS if k in t},
         aggregate=t["aggregate"],
@@ -206,17 +237,29 @@ def run(args) -> int:
         segment=t["segment"],
     )
     plants, roads, rows = make_scenarios(scen.plant, scen.road, **t["scenarios"])
-    problem = Problem(param, ctrl, plants, roads, scen.reference, scen.sim, scen.metrics)
+    members = t["members"]
+    jp, jr = jitter(plants, roads, members, t["jitter_t_start"], t["jitter_V"], t["seed"])
+    problem = Problem(param, ctrl, jp, jr, scen.reference, scen.sim, scen.metrics, t["prefilter"], members)
+    try:
+        theta0 = problem.theta0(cdict["poles"])
+    except ValueError as e:
+        raise ConfigError(f"tune.factors: the starting poles do not fit: {e}") from None
+    validation = None
+    if t["validate_members"] > 0:
+        validation = Validation.make(plants, roads, t["validate_members"], seed=t["seed"] + 1)
     hold = None
     if t["holdout"]:
         hold = make_scenarios(scen.plant, scen.road, **t["holdout"])
-    opt = make_optimizer(t["optimizer"], t["learning_rate"], t["clip"])
+    opt = make_optimizer(t["optimizer"], t["learning_rate"], t["clip"], t["schedule"], t["iterations"])
+    rise_t, over_t = (float(v) for v in settings.targets(scen.metrics))
 
     name = t["controller"]
     print(
-        f"[avss tune] {name}: {len(rows)} tuning scenario(s), "
-        f"{0 if hold is None else len(hold[2])} held out, {t['iterations']} iterations "
-        f"({t['optimizer']}, lr {t['learning_rate']}, {t['aggregate']}, {t['gradient']} mode)",
+        f"[avss tune] {name}: {len(rows)} tuning scenario(s) x {members} jittered member(s), "
+        f"validated on {t['validate_members']} perturbed member(s) each against rise <= {rise_t:g} s "
+        f"and overshoot <= {over_t:g} %, {0 if hold is None else len(hold[2])} held out, "
+        f"{t['iterations']} iterations ({t['optimizer']}, lr {t['learning_rate']} {t['schedule']}, "
+        f"{t['aggregate']}, {t['gradient']} mode)",
         file=sys.stderr,
         flush=True,
     )
@@ -225,22 +268,42 @@ def run(args) -> int:
     def progress(row):
         if args.quiet:
             return
-        re, im = param.poles(jnp.asarray(row["theta"]))
+        re, im = param.poles(jnp.asarray(row["theta"][: param.n_params]))
         poles = ", ".join(f"{r:.3g}{'' if abs(i) < 1e-9 else f'{i:+.3g}j'}" for r, i in zip(re, im))
+        pf = f"  prefilter {math.exp(row['theta'][-1]):.3g}" if t["prefilter"] else ""
+        val = ""
+        if "val_feasible" in row:
+            val = (
+                f"  exact: J {row['val_J_mean']:.4g} rise {row['val_rise_max']:.3g} s "
+                f"over {row['val_overshoot_max']:.3g} % {'ok' if row['val_feasible'] else '--'}"
+            )
         print(
-            f"[avss tune] it {row['iteration']:4d}  loss {row['loss']:.5g}  J {row['J']:.4g}  "
-            f"rise~ {row['rise_soft']:.3g} s  over~ {row['overshoot_soft']:.3g} %  "
-            f"poles [{poles}]  ({time.perf_counter() - t_start:.0f} s)",
+            f"[avss tune] it {row['iteration']:4d}  loss {row['loss']:.5g}{val}  "
+            f"poles [{poles}]{pf}  ({time.perf_counter() - t_start:.0f} s)",
             file=sys.stderr,
             flush=True,
         )
 
-    res = tune(problem, theta0, settings, opt, t["iterations"], callback=progress)
+    res = tune(
+        problem,
+        theta0,
+        settings,
+        opt,
+        t["iterations"],
+        callback=progress,
+        validation=validation,
+        patience=t["patience"],
+    )
+    base = Problem(param, ctrl, plants, roads, scen.reference, scen.sim, scen.metrics, t["prefilter"])
 
     def check(theta):
-        out = {"poles": param.as_list(theta), "tuning": _summary(evaluate_set(problem, theta), rows)}
+        c = base.controller_at(jnp.asarray(theta))
+        out = {"poles": param.as_list(theta[: param.n_params]), "prefilter_pole": float(c.prefilter.pole)}
+        out["tuning"] = _summary(evaluate_set(base, theta), rows)
+        if validation is not None:
+            out["validation"] = validate(base, theta, validation, settings)
         if hold is not None:
-            m = evaluate_set(problem, theta, hold[0], hold[1])
+            m = evaluate_set(base, theta, hold[0], hold[1])
             out["holdout"] = _summary(m, hold[2])
         return out
 
@@ -249,20 +312,30 @@ def run(args) -> int:
     for c in tuned["controllers"]:
         if c["name"] == name:
             c["poles"] = after["poles"]
+            c["prefilter_pole"] = after["prefilter_pole"]
             if c.get("u_max") is None:
                 c.pop("u_max", None)
     for sec in ("model", "metrics"):  # resolve() fills None defaults: leave them implicit
         tuned[sec] = {k: v for k, v in tuned[sec].items() if v is not None}
+    selection = {
+        "iteration": res.best_iteration,
+        "iterations_run": len(res.history) - 1,
+        "stopped": res.stopped,
+        "rule": "validated: meets the targets on every validation member, then lowest mean J"
+        if validation is not None
+        else "lowest objective",
+        "targets": {"rise_time_s": rise_t, "overshoot_pct": over_t},
+    }
 
     with AtomicDir(args.out) as tmp:
         write_toml(os.path.join(tmp, "tuned.toml"), tuned)
         _write_history(os.path.join(tmp, "history.csv"), res.history, param)
         with open(os.path.join(tmp, "metrics.json"), "w") as f:
-            json.dump({"before": before, "after": after, "best_iteration": res.best_iteration}, f, indent=2)
+            json.dump({"before": before, "after": after, "selection": selection}, f, indent=2)
         fig_dir = os.path.join(tmp, "figures")
         os.makedirs(fig_dir)
-        _loss_figure(res.history, os.path.join(fig_dir, "loss.png"))
-        sols = {"before": trajectory(problem, res.theta0), "after": trajectory(problem, res.theta)}
+        _loss_figure(res.history, os.path.join(fig_dir, "loss.png"), res.best_iteration)
+        sols = {"before": trajectory(base, res.theta0), "after": trajectory(base, res.theta)}
         tt = np.asarray(sols["before"].t)
         travel_figure(
             tt,
@@ -280,15 +353,35 @@ def run(args) -> int:
         )
     for label, d in (("before", before), ("after", after)):
         line = (
-            f"[avss tune] {label:>6s}: poles {d['poles']}  tuning J worst {d['tuning']['J_worst']:.4g} "
-            f"rise worst {d['tuning']['rise_time_s_worst']} s "
-            f"overshoot worst {d['tuning']['overshoot_pct_worst']} %"
+            f"[avss tune] {label:>6s}: poles {_poles_text(d['poles'])} prefilter {d['prefilter_pole']:.4g}  "
+            f"tuning J worst {d['tuning']['J_worst']:.4g} "
+            f"rise worst {_fmt(d['tuning']['rise_time_s_worst'])} s "
+            f"overshoot worst {_fmt(d['tuning']['overshoot_pct_worst'])} %"
         )
+        if "validation" in d:
+            v = d["validation"]
+            line += f"  validation: {v['n_meet']}/{v['n']} meet the requirements"
         if "holdout" in d:
             line += f"  holdout J worst {d['holdout']['J_worst']:.4g}"
         print(line)
+    print(
+        f"[avss tune] selected iteration {res.best_iteration} of {len(res.history) - 1} "
+        f"({selection['rule']}; stopped: {res.stopped})"
+    )
     print(f"[avss tune] wrote {args.out}/ (tuned.toml, history.csv, metrics.json, figures/)")
     return 0
+
+
+def _fmt(v):
+    return "n/a" if v is None else f"{v:.4g}"
+
+
+def _poles_text(poles) -> str:
+    return (
+        "["
+        + ", ".join(f"{p:.4g}" if not isinstance(p, list) else f"{p[0]:.4g}{p[1]:+.4g}j" for p in poles)
+        + "]"
+    )
 
 
 def _write_history(path, history, param):
@@ -296,21 +389,28 @@ def _write_history(path, history, param):
 
     keys = [k for k in history[0] if k != "theta"]
     n = param.n_poles
+    n_extra = len(history[0]["theta"]) - param.n_params
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(keys + [f"pole{i}_re" for i in range(n)] + [f"pole{i}_im" for i in range(n)])
+        extra = ["prefilter_pole"] if n_extra else []
+        w.writerow(keys + [f"pole{i}_re" for i in range(n)] + [f"pole{i}_im" for i in range(n)] + extra)
         for row in history:
-            re, im = param.poles(jnp.asarray(row["theta"]))
-            w.writerow([row[k] for k in keys] + [float(v) for v in re] + [float(v) for v in im])
+            re, im = param.poles(jnp.asarray(row["theta"][: param.n_params]))
+            pf = [math.exp(row["theta"][-1])] if n_extra else []
+            w.writerow([row[k] for k in keys] + [float(v) for v in re] + [float(v) for v in im] + pf)
 
 
-def _loss_figure(history, path):
+def _loss_figure(history, path, selected=None):
     import matplotlib.pyplot as plt
 
     it = [r["iteration"] for r in history]
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.semilogy(it, [r["loss"] for r in history], label="objective")
     ax.semilogy(it, [r["J"] for r in history], label="J (smooth plant)")
+    if "val_J_mean" in history[0]:
+        ax.semilogy(it, [r["val_J_mean"] for r in history], label="J (exact plant, validation mean)")
+    if selected is not None:
+        ax.axvline(selected, color="k", ls=":", lw=1, label=f"selected (iteration {selected})")
     ax.set(xlabel="iteration", ylabel="loss", title="Tuning history")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

@@ -58,6 +58,9 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "overshoot_max": (float, 5.0),
         "step_window": (float, 0.7),
     },
+    # `avss run --ensemble N` (issue 11): every controller also runs under `n` copies of the plant
+    # and initial state perturbed by `rel` (relative), and the metrics report their spread.
+    "ensemble": {"n": (int, 0), "rel": (float, 1e-9), "seed": (int, 0)},
 }
 
 ROAD_SCHEMAS = {
@@ -116,6 +119,8 @@ def _register_plugin_controllers():
 
 PLUGIN_CONTROLLERS = _register_plugin_controllers()
 
+MAX_ENSEMBLE = 1024  # members of `[ensemble]`: one vmapped batch per controller
+
 # Sections that other commands own; `avss run` validates them only as tables.
 FOREIGN_SECTIONS = ("sweep", "tune", "identify")
 SECTIONS = (
@@ -125,9 +130,19 @@ SECTIONS = (
     "reference",
     "sim",
     "metrics",
+    "ensemble",
     "controllers",
     *FOREIGN_SECTIONS,
 )
+
+
+# Bounds on what a config may ask for (issue 14), each stated once. A trajectory holds about
+# 11 float64 values per sample (x, y, u, w, y_ref, t): 1e6 samples are ~88 MB per controller.
+MAX_SAMPLES = 1_000_000  # sim.t_final / sim.Ts (and identify.n_samples x identify.hold)
+MAX_N_SUB = 1000  # solver steps per sample
+MAX_SOLVER_STEPS = 100_000_000  # samples x n_sub, ~100 s of RK4 for one trajectory
+MAX_ISO_TERMS = 10_000  # road.n_terms: every solver stage sums them
+_INT_RANGE = 2**63 - 1  # integers are int64 inside JAX
 
 
 def _check_value(key: str, kind, value):
@@ -140,14 +155,18 @@ def _check_value(key: str, kind, value):
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"{key}: expected an integer, got {type(value).__name__} {value!r}")
+        if abs(value) > _INT_RANGE:
+            raise ConfigError(f"{key}: integer out of range (|value| < 2^63), got {value}")
         return value
     if kind is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
         return value
-    if kind is str:
+    if kind is str or kind == "path":
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {type(value).__name__} {value!r}")
+        if kind == "path" and not value.strip():
+            raise ConfigError(f"{key}: expected a file path, got an empty string")
         return value
     if kind == "floats":
         if not isinstance(value, list):
@@ -166,6 +185,38 @@ def _check_value(key: str, kind, value):
                 out.append(_check_value(f"{key}[{i}]", float, p))
         return out
     raise AssertionError(kind)
+
+
+def _path_schemas(raw: dict):
+    """`(table, schema)` for every table of a raw config whose schema may hold a "path" key."""
+    for sec, schema in SCHEMA.items():
+        if isinstance(raw.get(sec), dict):
+            yield raw[sec], schema
+    road = raw.get("road")
+    if isinstance(road, dict) and road.get("kind", "bump") in ROAD_SCHEMAS:
+        yield road, ROAD_SCHEMAS[road.get("kind", "bump")]
+    ctrls = raw.get("controllers")
+    for c in ctrls if isinstance(ctrls, list) else []:
+        if isinstance(c, dict) and c.get("kind") in CONTROLLER_SCHEMAS:
+            yield c, CONTROLLER_SCHEMAS[c["kind"]]
+
+
+def absolutize_paths(raw: dict, base: str) -> dict:
+    """A copy of `raw` with every relative "path" value (e.g. `controllers.NAME.model_file`)
+    joined to the folder `base` (string operations only, no I/O). The CLI calls it with the
+    config file's folder for the file's values, then with the working directory for `--set`
+    values, so a config runs from any folder and its resolved copy holds absolute paths."""
+    import os.path
+
+    raw = copy.deepcopy(raw)
+    if not isinstance(raw, dict):
+        return raw
+    for table, schema in _path_schemas(raw):
+        for k, (kind, _) in schema.items():
+            v = table.get(k)
+            if kind == "path" and isinstance(v, str) and v.strip() and not os.path.isabs(v):
+                table[k] = os.path.normpath(os.path.join(base, os.path.expanduser(v)))
+    return raw
 
 
 def _fill(section: str, schema: dict, given: dict) -> dict:
@@ -193,7 +244,7 @@ def resolve(raw: dict[str, Any]) -> dict[str, Any]:
         if k not in SECTIONS:
             raise ConfigError(f"{k}: unknown section (known: {', '.join(SECTIONS)})")
     cfg: dict[str, Any] = {}
-    for sec in ("plant", "model", "reference", "sim", "metrics"):
+    for sec in ("plant", "model", "reference", "sim", "metrics", "ensemble"):
         cfg[sec] = _fill(sec, SCHEMA[sec], raw.get(sec, {}))
     road = dict(raw.get("road", {"kind": "bump"}))
     kind = road.pop("kind", "bump")
@@ -243,6 +294,19 @@ def _check_semantics(cfg):
         raise ConfigError(f"sim.solver: {sim['solver']} needs sim.adaptive = true")
     if sim["n_sub"] < 1:
         raise ConfigError(f"sim.n_sub: must be >= 1, got {sim['n_sub']}")
+    if sim["n_sub"] > MAX_N_SUB:
+        raise ConfigError(f"sim.n_sub: at most {MAX_N_SUB} solver steps per sample, got {sim['n_sub']}")
+    n_samples = sim["t_final"] / sim["Ts"]
+    if not n_samples <= MAX_SAMPLES:
+        raise ConfigError(
+            f"sim.t_final / sim.Ts: {sim['t_final']:g} s / {sim['Ts']:g} s = {n_samples:.3g} samples, "
+            f"more than the maximum {MAX_SAMPLES} (~{MAX_SAMPLES * 88 // 10**6} MB per trajectory)"
+        )
+    if round(n_samples) * sim["n_sub"] > MAX_SOLVER_STEPS:
+        raise ConfigError(
+            f"sim.n_sub: {round(n_samples)} samples x {sim['n_sub']} = "
+            f"{round(n_samples) * sim['n_sub']:.3g} solver steps, more than the maximum {MAX_SOLVER_STEPS:.0e}"
+        )
     for k in ("rtol", "atol", "travel_limit"):
         if sim[k] <= 0:
             raise ConfigError(f"sim.{k}: must be > 0, got {sim[k]}")
@@ -258,11 +322,23 @@ def _check_semantics(cfg):
             raise ConfigError(f"metrics.{k}: must be > 0, got {cfg['metrics'][k]}")
     if cfg["metrics"].get("u_max", 1.0) <= 0:
         raise ConfigError(f"metrics.u_max: must be > 0, got {cfg['metrics']['u_max']}")
+    ens = cfg["ensemble"]
+    if not 0 <= ens["n"] <= MAX_ENSEMBLE:
+        raise ConfigError(f"ensemble.n: must be in 0..{MAX_ENSEMBLE}, got {ens['n']}")
+    if not 0 <= ens["rel"] <= 0.1:
+        raise ConfigError(f"ensemble.rel: must be in [0, 0.1], got {ens['rel']}")
+    if ens["seed"] < 0:
+        raise ConfigError(f"ensemble.seed: must be >= 0, got {ens['seed']}")
     road = cfg["road"]
     if road["kind"] == "iso8608" and road["road_class"] not in ISO8608_CLASSES:
         raise ConfigError(f"road.road_class: must be one of A-H, got {road['road_class']!r}")
-    if road["kind"] == "iso8608" and road["n_terms"] < 2:
-        raise ConfigError(f"road.n_terms: must be >= 2, got {road['n_terms']}")
+    if road["kind"] == "iso8608":
+        if not 2 <= road["n_terms"] <= MAX_ISO_TERMS:
+            raise ConfigError(f"road.n_terms: must be in 2..{MAX_ISO_TERMS}, got {road['n_terms']}")
+        if road["seed"] < 0:
+            raise ConfigError(f"road.seed: must be >= 0, got {road['seed']}")
+        if road["t_fade"] < 0:
+            raise ConfigError(f"road.t_fade: must be >= 0, got {road['t_fade']}")
     for c in cfg["controllers"]:
         key = f"controllers.{c['name']}"
         if c.get("u_max") is not None and c["u_max"] <= 0:
@@ -337,6 +413,7 @@ def build_road(road: dict) -> AbstractRoad:
             args["V"],
             key=jax.random.key(args["seed"]),
             n_terms=args["n_terms"],
+            t_fade=args["t_fade"],
         )
     except ParameterError as e:
         raise ConfigError(f"road.{e.field}: {str(e).split(' ', 1)[1]}") from None

@@ -44,6 +44,7 @@ apply: the loop is a `lax.scan` over sampled control, not one `diffeqsolve`.)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 
@@ -55,13 +56,14 @@ import optax
 from jaxtyping import Array, Float
 
 from .controllers.fbl import FBL, lie_derivatives
+from .ensemble import perturb
 from .experiment import evaluate
-from .metrics import MetricSettings, performance_index, step_metrics
+from .metrics import MetricSettings, compute_metrics, performance_index, step_metrics
 from .params import PlantParams
 from .poles import PoleParam
 from .reference import Prefilter, StepSequence
 from .roads import AbstractRoad, Bump
-from .simulate import Simulator, Solution, initial_carry, loop_body, scan_inputs, to_solution
+from .simulate import Simulator, Solution, initial_carry, loop_body, scan_inputs, simulate, to_solution
 
 AGGREGATES = ("mean", "softmax", "cvar")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
@@ -74,12 +76,14 @@ class TuneSettings(eqx.Module):
       `y_m` the reference through a 4th-order critically damped model with pole `model_pole`
       (rad/s; 0: the controller's own prefilter pole, i.e. the error `e` of eq (40) itself).
     - `w_speed`, `s_min`: a bandwidth floor, `w_speed sum_i sp(ln(s_min / |p_i|))` (0 once every
-      pole is faster than `s_min` rad/s; `s_min = 0`: `2.2 / rise_max`, the bandwidth of a
-      first-order lag with the required rise time). It is what lets the tuner leave the paper's
-      poles (39): there the loop hits the travel limit at the bump, the smooth loss is flat in
-      the rise penalty (90 % is never reached) and noisy elsewhere, and its local gradient
-      points to *slower* poles (less control effort; measured: 80 Adam steps took -0.7 to
-      -0.01 rad/s without this term).
+      pole is faster than `s_min` rad/s; `s_min = 0`: the starting controller's prefilter pole,
+      so that the error dynamics of eq (42) are at least as fast as the reference they track).
+      It is what lets the tuner leave the paper's poles (39): there the loop hits the travel
+      limit at the bump, the smooth loss is flat in the rise penalty (90 % is never reached) and
+      noisy elsewhere, and its local gradient points to *slower* poles (less control effort;
+      measured: 80 Adam steps took -0.7 to -0.01 rad/s without this term). The old default
+      floor, `2.2 / rise_max` = 22 rad/s, started the descent where the post-bump loss is
+      chaotic, and Adam drifted to -2 rad/s (issue 11).
     - `w_rise`, `w_overshoot`, `w_guard`, `w_saturation`, `w_travel`: penalty weights (J is 1).
     - `beta`: sharpness of the smooth hinges (a transition ~ `1/beta` wide, relative).
     - `kappa_rise`: width of the soft crossing, as a fraction of the step.
@@ -97,6 +101,10 @@ class TuneSettings(eqx.Module):
       independent of the horizon; the default, since a pole set has only 4 parameters) or
       `"reverse"` (reverse mode through the segment-checkpointed `rollout`).
     - `segment`: samples per checkpointed segment for `"reverse"` (0: about `sqrt(n)`).
+    - `rise_target`, `overshoot_target`: the requirements the tuner aims at, tighter than
+      `metrics.rise_max` / `metrics.overshoot_max` (0: those). They replace the requirements in
+      the rise and overshoot penalties and in the validation that selects the result (`tune`), so
+      that the exact plant meets the real requirements with room to spare (issue 11).
     """
 
     w_model: float = 1.0
@@ -118,6 +126,14 @@ class TuneSettings(eqx.Module):
     eps_v: float = 0.05
     gradient: str = eqx.field(static=True, default="forward")
     segment: int = eqx.field(static=True, default=0)
+    rise_target: float = 0.0
+    overshoot_target: float = 0.0
+
+    def targets(self, ms: MetricSettings):
+        """`(rise, overshoot)` aimed at: the targets, or the requirements where a target is 0."""
+        rise = self.rise_target if self.rise_target > 0 else ms.rise_max
+        over = self.overshoot_target if self.overshoot_target > 0 else ms.overshoot_max
+        return rise, over
 
 
 # -- the checkpointed closed loop ----------------------------------------------------------------
@@ -199,7 +215,10 @@ class Problem(eqx.Module):
     - `param`: the `PoleParam` of `theta`;
     - `controller`: the FBL to tune (its poles are replaced by `param.poles(theta)`);
     - `plants`, `roads`: the scenarios, batched along a leading axis (`make_scenarios`);
-    - `reference`, `sim`, `metrics`: as in `avss run`.
+    - `reference`, `sim`, `metrics`: as in `avss run`;
+    - `tune_prefilter`: `theta` has one more entry, the log of the prefilter pole (rad/s);
+    - `n_members`: the scenarios are `n_members` consecutive jittered copies of each tuning
+      scenario (`jitter`); the objective averages over each scenario's members first.
     """
 
     param: PoleParam
@@ -209,6 +228,26 @@ class Problem(eqx.Module):
     reference: StepSequence
     sim: Simulator
     metrics: MetricSettings
+    tune_prefilter: bool = eqx.field(static=True, default=False)
+    n_members: int = eqx.field(static=True, default=1)
+
+    @property
+    def n_params(self) -> int:
+        return self.param.n_params + int(self.tune_prefilter)
+
+    def theta0(self, poles) -> np.ndarray:
+        """`theta` of the controller's prefilter pole (if tuned) and `poles`."""
+        th = list(np.asarray(self.param.from_poles(poles)))
+        if self.tune_prefilter:
+            th.append(math.log(float(self.controller.prefilter.pole)))
+        return np.asarray(th)
+
+    def controller_at(self, theta) -> FBL:
+        """The controller with the poles (and prefilter pole) of `theta`."""
+        ctrl = with_poles(self.controller, self.param, theta[: self.param.n_params])
+        if self.tune_prefilter:
+            ctrl = eqx.tree_at(lambda c: c.prefilter, ctrl, Prefilter(jnp.exp(theta[-1])))
+        return ctrl
 
     @property
     def n_scenarios(self) -> int:
@@ -222,7 +261,7 @@ def with_poles(controller: FBL, param: PoleParam, theta) -> FBL:
 
 def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
     """The smooth objective on one scenario (module docstring). **Returns:** `(L, parts)`."""
-    ctrl = dataclasses.replace(with_poles(problem.controller, problem.param, theta), soft=True)
+    ctrl = dataclasses.replace(problem.controller_at(theta), soft=True)
     model = ctrl.model
     ctrl = eqx.tree_at(lambda c: c.model.eps_v, ctrl, jnp.maximum(model.eps_v, settings.eps_v))
     sim = dataclasses.replace(problem.sim, travel_limit=1e3)
@@ -233,8 +272,9 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
     J = performance_index(sol.t, sol.y, sol.y_ref, sol.u, ms.y_max, ms.u_max)
     rise, over, valid = soft_step_metrics(sol.t, sol.y, problem.reference, t_final, sim.Ts, settings)
     b = settings.beta
-    p_rise = jnp.sum(jnp.where(valid, _hinge(rise / ms.rise_max - 1.0, b), 0.0))
-    p_over = jnp.sum(jnp.where(valid, _hinge(over / ms.overshoot_max - 1.0, b), 0.0))
+    rise_t, over_t = settings.targets(ms)
+    p_rise = jnp.sum(jnp.where(valid, _hinge(rise / rise_t - 1.0, b), 0.0))
+    p_over = jnp.sum(jnp.where(valid, _hinge(over / over_t - 1.0, b), 0.0))
     _, g = jax.vmap(lambda x: lie_derivatives(x, ctrl.model))(sol.x)
     _, g0 = lie_derivatives(jnp.zeros(6), ctrl.model)
     kg = settings.kappa_guard
@@ -247,8 +287,8 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
     levels = problem.reference.levels
     step = jnp.max(jnp.abs(jnp.diff(jnp.concatenate([jnp.zeros(1), levels]))))
     p_model = jnp.mean(((sol.y - y_m) / jnp.where(step > 0, step, ms.y_max)) ** 2)
-    speeds = jnp.hypot(*problem.param.continuous(theta))
-    s_min = settings.s_min if settings.s_min > 0 else 2.2 / ms.rise_max
+    speeds = jnp.hypot(*problem.param.continuous(theta[: problem.param.n_params]))
+    s_min = _s_min(problem, settings)
     p_speed = jnp.sum(_hinge(jnp.log(s_min / speeds), b))
     L = (
         J
@@ -314,10 +354,15 @@ def objective(theta, problem: Problem, settings: TuneSettings):
         problem.plants, problem.roads
     )
     parts = dict(parts, loss=losses)
-    return aggregate(losses, settings), parts
+    per_scenario = jnp.mean(losses.reshape(-1, problem.n_members), axis=1)
+    return aggregate(per_scenario, settings), parts
 
 
 # -- scenarios -------------------------------------------------------------------------------------
+
+
+def _stack(xs):
+    return jax.tree.map(lambda *a: jnp.stack(a), *xs)
 
 
 def make_scenarios(plant: PlantParams, road: Bump, V=None, a=None, ms=None):
@@ -330,35 +375,111 @@ def make_scenarios(plant: PlantParams, road: Bump, V=None, a=None, ms=None):
     rows = [{"V": v, "a": h, "ms": m} for v in Vs for h in As for m in Ms]
     plants = [dataclasses.replace(plant, ms=jnp.asarray(r["ms"])) for r in rows]
     roads = [dataclasses.replace(road, V=jnp.asarray(r["V"]), a=jnp.asarray(r["a"])) for r in rows]
-    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-    return stack(plants), stack(roads), rows
+    return _stack(plants), _stack(roads), rows
 
 
-def _eval_one(ctrl, plant, road, reference, sim, metrics):
-    sol, m = evaluate(plant, road, ctrl, reference, sim, metrics)
+def jitter(plants: PlantParams, roads: Bump, n: int, t_start: float, V: float, seed: int = 0):
+    """Each scenario repeated `n` times, consecutively: member 0 as given, the others with the
+    bump's start moved by `U(-t_start, t_start)` s and its speed scaled by `1 + U(-V, V)`.
+
+    The objective's ensemble (issue 11): through the bump the saturated loop is chaotic, so the
+    loss of one scenario is a noisy function of the poles whose local gradient can point anywhere;
+    the mean over nearby bumps is smoother, and its minimiser does not hang on the last bit."""
+    rep = lambda a: jnp.repeat(a, n, axis=0)  # noqa: E731
+    plants, roads = jax.tree.map(rep, plants), jax.tree.map(rep, roads)
+    if n == 1:
+        return plants, roads
+    m = roads.V.shape[0]
+    kt, kv = jax.random.split(jax.random.key(seed))
+    first = (jnp.arange(m) % n) == 0
+    dt = jnp.where(first, 0.0, t_start * jax.random.uniform(kt, (m,), minval=-1, maxval=1))
+    dv = jnp.where(first, 0.0, V * jax.random.uniform(kv, (m,), minval=-1, maxval=1))
+    roads = dataclasses.replace(roads, t_start=roads.t_start + dt, V=roads.V * (1 + dv))
+    return plants, roads
+
+
+class Validation(eqx.Module):
+    """The exact-plant check that selects the tuner's result: each tuning scenario as given and
+    under `n` members of `avss_jax.ensemble.perturb` (1e-9 relative noise in the plant and initial
+    state), with hard guards and the configured travel limit: `n + 1` runs per scenario.
+    """
+
+    plants: PlantParams
+    roads: AbstractRoad
+    x0: Array
+    n: int = eqx.field(static=True)
+
+    @classmethod
+    def make(cls, plants, roads, n: int = 8, rel: float = 1e-9, seed: int = 1) -> Validation:
+        m = int(jnp.shape(plants.ms)[0])
+        ps, x0s = [], []
+        for i in range(m):
+            nominal = jax.tree.map(lambda a: a[i], plants)
+            p, x0 = perturb(nominal, n, rel, seed + i)
+            ps.append(jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), nominal, p))
+            x0s.append(jnp.concatenate([jnp.zeros((1, 6)), x0]))
+        cat = lambda *a: jnp.concatenate(a)  # noqa: E731
+        roads = jax.tree.map(lambda a: jnp.repeat(a, n + 1, 0), roads)
+        return cls(jax.tree.map(cat, *ps), roads, cat(*x0s), n)
+
+
+def _eval_one(ctrl, plant, road, x0, reference, sim, metrics):
+    sol = simulate(plant, road, ctrl, reference, sim, x0)
+    m = compute_metrics(sol, plant, reference, metrics, sim.n_steps * sim.Ts)
     rise, over, _ = step_metrics(sol.t, sol.y, reference, sim.n_steps * sim.Ts)
     return dict(m, rise_time_s_steps=rise, overshoot_pct_steps=over)
 
 
-# Module level, so that before/after and tuning/held-out sets of one size share one compile.
-_eval_batch = eqx.filter_jit(eqx.filter_vmap(_eval_one, in_axes=(None, 0, 0, None, None, None)))
+# Module level, so that before/after, validation and held-out sets of one size share one compile.
+_eval_batch = eqx.filter_jit(eqx.filter_vmap(_eval_one, in_axes=(None, 0, 0, 0, None, None, None)))
 _trajectory = eqx.filter_jit(lambda c, p, r, ref, sim, ms: evaluate(p, r, c, ref, sim, ms)[0])
 
 
-def evaluate_set(problem: Problem, theta, plants=None, roads=None) -> dict[str, Array]:
+def evaluate_set(problem: Problem, theta, plants=None, roads=None, x0=None) -> dict[str, Array]:
     """Exact metrics (the plant as given, hard guards, the configured travel limit) of the
-    controller with `param.poles(theta)` on a batch of scenarios: `evaluate` under `vmap`, plus
-    the per-step `rise_time_s_steps` and `overshoot_pct_steps` (the headline values are the worst
-    step)."""
-    ctrl = dataclasses.replace(with_poles(problem.controller, problem.param, theta), soft=False)
+    controller of `theta` on a batch of scenarios (default: the problem's own): `evaluate` under
+    `vmap`, plus the per-step `rise_time_s_steps` and `overshoot_pct_steps` (the headline values
+    are the worst step)."""
+    ctrl = dataclasses.replace(problem.controller_at(jnp.asarray(theta)), soft=False)
     plants = problem.plants if plants is None else plants
     roads = problem.roads if roads is None else roads
-    return _eval_batch(ctrl, plants, roads, problem.reference, problem.sim, problem.metrics)
+    x0 = jnp.zeros((int(jnp.shape(plants.ms)[0]), 6)) if x0 is None else x0
+    return _eval_batch(ctrl, plants, roads, x0, problem.reference, problem.sim, problem.metrics)
+
+
+def validate(problem: Problem, theta, validation: Validation, settings: TuneSettings) -> dict:
+    """Score `theta` on the exact plant (`Validation`). **Returns** a dict: `feasible` (every member
+    ok and within `settings.targets`), `J_mean`, `J_max`, `rise_max`, `overshoot_max` (worst
+    member), `n_meet` (members meeting the *requirements* `metrics.rise_max/overshoot_max`) and
+    `n`."""
+    m = evaluate_set(problem, theta, validation.plants, validation.roads, validation.x0)
+    rise_t, over_t = (float(v) for v in settings.targets(problem.metrics))
+    rise = np.nan_to_num(np.asarray(m["rise_time_s"], dtype=float), nan=np.inf)
+    over = np.nan_to_num(np.asarray(m["overshoot_pct"], dtype=float), nan=np.inf)
+    ok = np.asarray(m["status"]) == 0
+    J = np.asarray(m["J"], dtype=float)
+    return {
+        "feasible": bool(np.all(ok & (rise <= rise_t + 1e-12) & (over <= over_t))),
+        "J_mean": float(np.mean(J)),
+        "J_max": float(np.max(J)),
+        "rise_max": float(np.max(rise)),
+        "overshoot_max": float(np.max(over)),
+        "n_meet": int(np.sum(np.asarray(m["meets_requirements"]))),
+        "n": int(J.shape[0]),
+    }
+
+
+def _score(v: dict, rise_t: float, over_t: float) -> tuple:
+    """Selection order: feasible before infeasible; then lowest mean J (feasible) or lowest worst
+    violation of the targets (infeasible)."""
+    if v["feasible"]:
+        return (0, v["J_mean"])
+    return (1, max(v["rise_max"] / rise_t, v["overshoot_max"] / over_t))
 
 
 def trajectory(problem: Problem, theta, i: int = 0) -> Solution:
     """The exact, hard-guard trajectory of scenario `i` (for figures)."""
-    ctrl = dataclasses.replace(with_poles(problem.controller, problem.param, theta), soft=False)
+    ctrl = dataclasses.replace(problem.controller_at(jnp.asarray(theta)), soft=False)
     p = jax.tree.map(lambda a: a[i], problem.plants)
     r = jax.tree.map(lambda a: a[i], problem.roads)
     return _trajectory(ctrl, p, r, problem.reference, problem.sim, problem.metrics)
@@ -366,21 +487,43 @@ def trajectory(problem: Problem, theta, i: int = 0) -> Solution:
 
 # -- the optimiser ---------------------------------------------------------------------------------
 
+SCHEDULES = ("constant", "cosine")
 
-def make_optimizer(name: str = "adam", learning_rate: float = 0.05, clip: float = 1.0):
-    """An optax optimiser with global-norm clipping (`clip <= 0` disables it)."""
+
+@functools.lru_cache(maxsize=32)
+def make_optimizer(
+    name: str = "adam",
+    learning_rate: float = 0.05,
+    clip: float = 1.0,
+    schedule: str = "constant",
+    iterations: int = 100,
+):
+    """An optax optimiser with global-norm clipping (`clip <= 0` disables it) and a step-size
+    schedule: `"constant"`, or `"cosine"` (from `learning_rate` down to a tenth of it over
+    `iterations`). Cached, so that equal settings give the same object and `tune`'s jitted step
+    compiles once per process."""
     if name not in OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {name!r}")
-    opt = getattr(optax, name)(learning_rate)
+    if schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+    lr = learning_rate
+    if schedule == "cosine":
+        lr = optax.cosine_decay_schedule(learning_rate, max(iterations, 1), alpha=0.1)
+    opt = getattr(optax, name)(lr)
     return optax.chain(optax.clip_by_global_norm(clip), opt) if clip > 0 else opt
+
+
+def _s_min(problem: Problem, settings: TuneSettings):
+    return settings.s_min if settings.s_min > 0 else problem.controller.prefilter.pole
 
 
 def _warmup(problem: Problem, theta, settings: TuneSettings, steps: int = 500):
     """Phase 1: gradient descent on the bandwidth floor alone (no simulation: microseconds a
     step) until every pole is faster than `s_min`. Phase 2 (`tune`) then starts where the closed
     loop is well behaved (the `w_speed` docstring of `TuneSettings`)."""
-    s_min = settings.s_min if settings.s_min > 0 else 2.2 / float(problem.metrics.rise_max)
-    speeds = lambda th: jnp.hypot(*problem.param.continuous(th))  # noqa: E731
+    s_min = float(_s_min(problem, settings))
+    n = problem.param.n_params
+    speeds = lambda th: jnp.hypot(*problem.param.continuous(th[:n]))  # noqa: E731
     floor = lambda th: jnp.sum(_hinge(jnp.log(1.05 * s_min / speeds(th)), settings.beta))  # noqa: E731
     opt = optax.adam(0.1)
     state = opt.init(theta)
@@ -393,12 +536,22 @@ def _warmup(problem: Problem, theta, settings: TuneSettings, steps: int = 500):
     return theta
 
 
+@eqx.filter_jit
+def _step(theta, state, problem, settings, optimizer):
+    (loss, parts), grad = value_and_grad(theta, problem, settings)
+    grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+    updates, state = optimizer.update(grad, state, theta)
+    return optax.apply_updates(theta, updates), state, loss, parts
+
+
 @dataclasses.dataclass
 class TuneResult:
     theta0: np.ndarray
-    theta: np.ndarray  # the best iterate by loss
-    history: list[dict]  # one row per iteration: iteration, loss, parts, theta
+    theta: np.ndarray  # the selected iterate (validated, `tune`), or the best by loss without one
+    history: list[dict]  # one row per iteration: iteration, loss, parts, validation, theta
     best_iteration: int
+    validation: dict | None = None  # `validate` of the selected iterate
+    stopped: str = "iterations"  # why the loop ended: "iterations" or "patience"
 
 
 def tune(
@@ -408,38 +561,55 @@ def tune(
     optimizer: optax.GradientTransformation | None = None,
     iterations: int = 100,
     callback: Callable[[dict], None] | None = None,
+    validation: Validation | None = None,
+    patience: int = 0,
 ) -> TuneResult:
     """Minimise `objective` over `theta` from `theta0` with `optimizer` (Adam, lr 0.05, by
-    default), after the bandwidth warm-up `_warmup` when `settings.w_speed > 0`. Returns the
-    best iterate seen (a non-convex problem: the last one can be worse).
+    default), after the bandwidth warm-up `_warmup` when `settings.w_speed > 0`.
+
+    **Selection** (issue 11). The smooth objective on the smoothed plant is a surrogate: its
+    minimum is not where the exact plant meets the requirements best, and through the chaotic
+    bump response its value jumps between iterates. With a `validation`, every iterate is
+    checked on the exact plant with the hard guards (`validate`) and the result is the first by
+    `_score`: an iterate that meets `settings.targets` on every validation member, with the lowest
+    mean J; the loss only drives the descent. Without one, the result is the iterate of lowest
+    loss. The loop stops after `iterations` steps, or once an iterate is feasible and `patience`
+    (> 0) further iterations have not improved the selection.
 
     `callback(row)` is called after each evaluation (for progress); `row` has `iteration`,
-    `loss`, the mean of each part and `theta`.
+    `loss`, the mean of each part, `theta` and, with a validation, `val_*` entries.
     """
     optimizer = optimizer or make_optimizer()
     theta = jnp.asarray(theta0, dtype=float)
-
-    @eqx.filter_jit
-    def step(theta, state, problem):
-        (loss, parts), grad = value_and_grad(theta, problem, settings)
-        grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
-        updates, state = optimizer.update(grad, state, theta)
-        return optax.apply_updates(theta, updates), state, loss, parts
-
     if settings.w_speed > 0:
         theta = _warmup(problem, theta, settings)
     state = optimizer.init(theta)
-    history, best, best_loss, best_i = [], theta, np.inf, 0
+    rise_t, over_t = (float(v) for v in settings.targets(problem.metrics))
+    history, best, best_key, best_i, best_v = [], theta, (2, np.inf), 0, None
+    stopped, since = "iterations", 0
     for i in range(iterations + 1):
-        new, new_state, loss, parts = step(theta, state, problem)
+        new, new_state, loss, parts = _step(theta, state, problem, settings, optimizer)
         row = {"iteration": i, "loss": float(loss)}
         row.update({k: float(jnp.mean(v)) for k, v in parts.items() if k != "loss"})
+        v = None
+        if validation is not None:
+            v = validate(problem, theta, validation, settings)
+            row.update(
+                {f"val_{k}": v[k] for k in ("feasible", "J_mean", "rise_max", "overshoot_max", "n_meet")}
+            )
+            key = _score(v, rise_t, over_t)
+        else:
+            key = (0, row["loss"]) if np.isfinite(row["loss"]) else (2, np.inf)
         row["theta"] = np.asarray(theta).tolist()
         history.append(row)
         if callback is not None:
             callback(row)
-        if np.isfinite(row["loss"]) and row["loss"] < best_loss:
-            best, best_loss, best_i = theta, row["loss"], i
+        since += 1
+        if key < best_key:
+            best, best_key, best_i, best_v, since = theta, key, i, v, 0
+        if patience > 0 and best_key[0] == 0 and since >= patience:
+            stopped = "patience"
+            break
         if i < iterations:  # the last pass only scores the final iterate
             theta, state = new, new_state
-    return TuneResult(np.asarray(theta0), np.asarray(best), history, best_i)
+    return TuneResult(np.asarray(theta0), np.asarray(best), history, best_i, best_v, stopped)

@@ -1,0 +1,99 @@
+"""Perturbation ensembles: how far a result moves under last-bit noise (issue 11). Core: no I/O.
+
+The closed loops through the eq (5) bump saturate the valve and are chaotic (README, "Chaos"): a
+1e-14 relative change of one parameter moves the FBL travel by 0.6 mm. A metric measured once is
+then one draw from a distribution whose width is set by the loop, not by the parameter, and a
+"meets the requirements" decided by a few milliseconds of rise time may flip on another CPU or
+after a harmless change of the compiled code. The ensemble stands in for those machines: `n`
+copies of the plant with every `PlantParams` field scaled by `1 + rel z` and the initial state
+moved by `rel z` times a scale per state (0.1 m, 0.1 m, 1 m/s, 1 m/s, `Ps`, `x6_max`), with
+`z ~ U(-1, 1)` seeded, run as one vmapped batch.
+
+`spread` reduces the members' metrics to min / median / max per metric and counts the members
+that meet the requirements; `verdict` is `"met"` when the nominal run and every member meet
+them, `"not met"` when none does, and `"fragile"` otherwise (a "meets" that flips under 1e-9
+relative noise is not a result).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .metrics import MetricSettings, compute_metrics
+from .params import PlantParams
+from .reference import StepSequence
+from .roads import AbstractRoad
+from .simulate import Simulator, simulate
+
+
+def perturb(
+    plant: PlantParams, n: int, rel: float = 1e-9, seed: int = 0
+) -> tuple[PlantParams, Float[Array, "n 6"]]:
+    """`n` perturbed copies of `plant` (batched along a leading axis) and `n` initial states
+    (module docstring). `rel = 0` gives `n` exact copies at rest."""
+    fields = [f.name for f in dataclasses.fields(plant) if f.init]
+    kp, kx = jax.random.split(jax.random.key(seed))
+    z = jax.random.uniform(kp, (len(fields), n), minval=-1.0, maxval=1.0)
+    values = {f: jnp.asarray(getattr(plant, f)) * (1.0 + rel * z[i]) for i, f in enumerate(fields)}
+    plants = dataclasses.replace(plant, **values)
+    scale = jnp.stack([0.1, 0.1, 1.0, 1.0, plant.Ps, plant.x6_max])
+    x0 = rel * scale * jax.random.uniform(kx, (n, 6), minval=-1.0, maxval=1.0)
+    return plants, x0
+
+
+def _evaluate(plant, x0, road, controller, reference, sim, settings):
+    sol = simulate(plant, road, controller, reference, sim, x0)
+    return compute_metrics(sol, plant, reference, settings, sim.n_steps * sim.Ts)
+
+
+_evaluate_members = eqx.filter_jit(eqx.filter_vmap(_evaluate, in_axes=(0, 0, None, None, None, None, None)))
+
+
+def evaluate_members(
+    plants: PlantParams,
+    x0: Float[Array, "n 6"],
+    road: AbstractRoad,
+    controller,
+    reference: StepSequence,
+    sim: Simulator,
+    settings: MetricSettings,
+) -> dict[str, Array]:
+    """The metrics of `compute_metrics` for each member (one vmapped, jitted batch)."""
+    return _evaluate_members(plants, x0, road, controller, reference, sim, settings)
+
+
+SPREAD_KEYS = (
+    "J",
+    "rise_time_s",
+    "overshoot_pct",
+    "steady_state_error_pct",
+    "control_peak_pct",
+    "travel_max",
+)
+
+
+def spread(members: dict[str, Array], nominal_meets: bool) -> dict:
+    """min / median / max of each metric over the members (NaN, i.e. a step that never rose, counts
+    as +inf: the worst), the number meeting the requirements, and the verdict."""
+    out = {"n": int(np.shape(members["J"])[0])}
+    for k in SPREAD_KEYS:
+        a = np.asarray(members[k], dtype=float)
+        a = np.where(np.isnan(a), np.inf, a)
+        out[k] = {"min": float(np.min(a)), "median": float(np.median(a)), "max": float(np.max(a))}
+    meets = np.asarray(members["meets_requirements"], dtype=bool)
+    ok = np.asarray(members["status"]) == 0
+    out["n_meet"] = int(meets.sum())
+    out["n_ok"] = int(ok.sum())
+    if nominal_meets and meets.all():
+        out["verdict"] = "met"
+    elif not nominal_meets and not meets.any():
+        out["verdict"] = "not met"
+    else:
+        out["verdict"] = "fragile"
+    return out
