@@ -85,21 +85,33 @@ class Sine(AbstractRoad):
 ISO8608_CLASSES = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
 
 
+N0 = 0.1  # ISO 8608 reference spatial frequency (cycle/m)
+
+
 class ISO8608(AbstractRoad):
     """A random road of ISO 8608 class A-H at speed V, as a closed-form sum of sinusoids.
 
-    `w(t) = sum_i sqrt(2 Gd(n_i) dn) cos(2 pi n_i V t + phi_i)`, with
-    `Gd(n) = Gd0 (n / 0.1)^-2` on `n_terms` spatial frequencies spaced evenly between `n_min` and
-    `n_max` (cycle/m), and phases `phi_i` drawn uniformly from the seed. Use `ISO8608.make`.
-    The profile is faded in linearly over `t_fade` seconds so that the car, which starts at rest
-    at w = 0, does not see a step at t = 0.
+    `w(t) = sum_i sqrt(2 Gd0 b_i) cos(2 pi n_i V t + phi_i)` for the displacement PSD
+    `Gd(n) = Gd0 (n / n0)^-2`, `n0 = 0.1` cycle/m. The band `[n_min, n_max]` is cut into
+    `n_terms` bands of equal logarithmic width; line `i` sits at its band's geometric centre
+    `n_i` and carries exactly the standard's power in its band, `Gd0 b_i` with
+    `b_i = int (n/n0)^-2 dn = n0^2 (1/n_lo - 1/n_hi)`. So every octave gets its standard power
+    and the variance is the standard's integral over `[n_min, n_max]` (class C, 0.011-2.83
+    cycle/m: RMS 15.2 mm). (Evenly spaced lines with `Gd(n_i) dn` gave the lowest line 2.6x its
+    octave's power and the road 1.87x the variance, issue 14.) Phases `phi_i` are uniform from
+    the seed. Use `ISO8608.make`. The profile is faded in linearly over `t_fade` seconds so that
+    the car, which starts at rest at w = 0, does not see a step at t = 0.
     """
 
     Gd0: Float[Array, ""]
     V: Float[Array, ""]
     n: Float[Array, " k"]
+    band: Float[Array, " k"]  # b_i (cycle/m): line i's variance is Gd0 * band_i
     phase: Float[Array, " k"]
     t_fade: Float[Array, ""] = eqx.field(converter=_f, default=0.5)
+
+    def __check_init__(self):
+        check_nonnegative(self, ("t_fade",))
 
     @classmethod
     def make(
@@ -111,15 +123,26 @@ class ISO8608(AbstractRoad):
         n_terms: int = 200,
         n_min: float = 0.011,
         n_max: float = 2.83,
+        t_fade: float = 0.5,
     ) -> ISO8608:
         if road_class not in ISO8608_CLASSES:
             raise ValueError(f"road class must be one of A-H, got {road_class!r}")
-        n = jnp.linspace(n_min, n_max, n_terms)
+        if not 0 < n_min < n_max or n_terms < 1:
+            raise ValueError(f"need 0 < n_min < n_max and n_terms >= 1, got {n_min}, {n_max}, {n_terms}")
+        edges = np.geomspace(n_min, n_max, n_terms + 1)
+        n = np.sqrt(edges[:-1] * edges[1:])
+        band = N0**2 * (1 / edges[:-1] - 1 / edges[1:])
         phase = jax.random.uniform(key, (n_terms,), maxval=2 * np.pi)
-        return cls(jnp.asarray(ISO8608_CLASSES[road_class]), jnp.asarray(V, dtype=float), n, phase)
+        return cls(
+            jnp.asarray(ISO8608_CLASSES[road_class]),
+            jnp.asarray(V, dtype=float),
+            jnp.asarray(n),
+            jnp.asarray(band),
+            phase,
+            t_fade,
+        )
 
     def __call__(self, t):
-        dn = self.n[1] - self.n[0]
-        amp = jnp.sqrt(2 * self.Gd0 * (self.n / 0.1) ** -2 * dn)
+        amp = jnp.sqrt(2 * self.Gd0 * self.band)
         fade = jnp.clip(t / jnp.maximum(self.t_fade, 1e-12), 0.0, 1.0)
         return fade * jnp.sum(amp * jnp.cos(2 * jnp.pi * self.n * self.V * t + self.phase))
