@@ -15,6 +15,10 @@ Conventions (stated once, used everywhere):
   the window. The headline value is the worst step. A step that never reaches 90 % has an
   infinite rise time.
 - **Requirements** (Section 3): rise time <= 0.1 s and overshoot <= 5 %.
+- **Failed runs** (`status != ok`): after the first failure, at sample `k_fail`, the simulator
+  freezes the state. Every metric covers only the samples `k < k_fail`: J is their mean (and
+  `J_partial` is true), a step that starts at or after `t_{k_fail}` reports NaN (`null` in
+  `metrics.json`), and a step in progress is measured on its window up to the failure.
 """
 
 from __future__ import annotations
@@ -44,12 +48,16 @@ def performance_index(t, y, y_ref, u, y_max, u_max) -> Float[Array, ""]:
     return jnp.mean(((y - y_ref) / y_max) ** 2 + (u / u_max) ** 2)
 
 
-def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.inf):
+def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.inf, *, valid=None):
     """Rise time (s), overshoot (%) and steady-state error (%) for each step of `reference`.
 
-    **Returns:** three arrays, one value per step (NaN for a step of zero size or outside the
-    horizon).
+    `valid` (bool per sample, default all) restricts every window to the valid samples (those
+    before a failure, module docstring).
+
+    **Returns:** three arrays, one value per step (NaN for a step of zero size, outside the
+    horizon, or without a valid sample in its window).
     """
+    valid = jnp.ones(jnp.shape(t), bool) if valid is None else valid
     times = reference.times
     levels = reference.levels
     prev = jnp.concatenate([jnp.zeros(1, levels.dtype), levels[:-1]])
@@ -59,8 +67,8 @@ def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.
         size = y1 - y0
         sgn = jnp.where(size >= 0, 1.0, -1.0)
         mag = jnp.abs(size)
-        valid = (mag > 0) & (t0 < t_final)
-        win = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
+        win = (t >= t0 - 1e-12) & (t < t1 - 1e-12) & valid
+        ok = (mag > 0) & (t0 < t_final) & jnp.any(win)
         prog = sgn * (y - y0) / jnp.where(mag > 0, mag, 1.0)  # 0 at start, 1 at the new level
         big = jnp.inf
         t10 = jnp.min(jnp.where(win & (prog >= 0.1), t, big))
@@ -72,7 +80,7 @@ def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.
         mean_tail = jnp.sum(jnp.where(tail, y, 0.0)) / jnp.maximum(jnp.sum(tail), 1)
         sse = 100 * jnp.abs(mean_tail - y1) / jnp.where(mag > 0, mag, 1.0)
         nan = jnp.nan
-        return jnp.where(valid, rise, nan), jnp.where(valid, over, nan), jnp.where(valid, sse, nan)
+        return jnp.where(ok, rise, nan), jnp.where(ok, over, nan), jnp.where(ok, sse, nan)
 
     import jax
 
@@ -83,34 +91,48 @@ def _nanmax(a):
     return jnp.where(jnp.all(jnp.isnan(a)), jnp.nan, jnp.nanmax(a))
 
 
+def _masked_mean(a, valid):
+    n = jnp.sum(valid)
+    return jnp.where(n > 0, jnp.sum(jnp.where(valid, a, 0.0)) / jnp.maximum(n, 1), jnp.nan)
+
+
+def _masked_max(a, valid):
+    return jnp.where(jnp.any(valid), jnp.max(jnp.where(valid, a, -jnp.inf)), jnp.nan)
+
+
 def compute_metrics(
     sol, plant: PlantParams, reference: StepSequence, settings: MetricSettings, t_final: float
 ) -> dict[str, Array]:
     """All metrics of one run (a `Solution`), as a flat dict of scalars (vmappable).
 
-    Keys: `J`, `rise_time_s`, `overshoot_pct`, `steady_state_error_pct` (worst step),
-    `control_peak_pct` (peak |u| as % of u_max), `control_rms`, `body_acc_rms`, `body_acc_peak`,
-    `travel_max`, `tyre_deflection_rms`, `tyre_load_ratio_peak`, `meets_rise`,
-    `meets_overshoot`, `meets_requirements`, `status`, and the controller counters.
+    Keys: `J`, `J_partial` (true for a failed run: J covers only the samples before `k_fail`),
+    `rise_time_s`, `overshoot_pct`, `steady_state_error_pct` (worst step), `control_peak_pct`
+    (peak |u| as % of u_max), `control_rms`, `body_acc_rms`, `body_acc_peak`, `travel_max`,
+    `tyre_deflection_rms`, `tyre_load_ratio_peak`, `meets_rise`, `meets_overshoot`,
+    `meets_requirements`, `status`, `k_fail`, and the controller counters. Every metric covers
+    only the samples before `k_fail` (module docstring).
     """
     out = outputs(sol.x, sol.w, plant)
-    rise, over, sse = step_metrics(sol.t, sol.y, reference, t_final, settings.step_window)
+    valid = jnp.arange(sol.t.shape[0]) < sol.k_fail
+    rise, over, sse = step_metrics(sol.t, sol.y, reference, t_final, settings.step_window, valid=valid)
     rise_w, over_w, sse_w = _nanmax(rise), _nanmax(over), _nanmax(sse)
     meets_rise = rise_w <= settings.rise_max
     meets_over = over_w <= settings.overshoot_max
     ok = sol.status == 0
+    err = ((sol.y - sol.y_ref) / settings.y_max) ** 2 + (sol.u / settings.u_max) ** 2
     m = {
-        "J": performance_index(sol.t, sol.y, sol.y_ref, sol.u, settings.y_max, settings.u_max),
+        "J": _masked_mean(err, valid),  # = performance_index on the valid samples
+        "J_partial": ~ok,
         "rise_time_s": rise_w,
         "overshoot_pct": over_w,
         "steady_state_error_pct": sse_w,
-        "control_peak_pct": 100 * jnp.max(jnp.abs(sol.u)) / settings.u_max,
-        "control_rms": jnp.sqrt(jnp.mean(sol.u**2)),
-        "body_acc_rms": jnp.sqrt(jnp.mean(out["body_acc"] ** 2)),
-        "body_acc_peak": jnp.max(jnp.abs(out["body_acc"])),
-        "travel_max": jnp.max(jnp.abs(sol.y)),
-        "tyre_deflection_rms": jnp.sqrt(jnp.mean(out["tyre_deflection"] ** 2)),
-        "tyre_load_ratio_peak": jnp.max(out["tyre_load_ratio"]),
+        "control_peak_pct": 100 * _masked_max(jnp.abs(sol.u), valid) / settings.u_max,
+        "control_rms": jnp.sqrt(_masked_mean(sol.u**2, valid)),
+        "body_acc_rms": jnp.sqrt(_masked_mean(out["body_acc"] ** 2, valid)),
+        "body_acc_peak": _masked_max(jnp.abs(out["body_acc"]), valid),
+        "travel_max": _masked_max(jnp.abs(sol.y), valid),
+        "tyre_deflection_rms": jnp.sqrt(_masked_mean(out["tyre_deflection"] ** 2, valid)),
+        "tyre_load_ratio_peak": _masked_max(out["tyre_load_ratio"], valid),
         "meets_rise": meets_rise & ok,
         "meets_overshoot": meets_over & ok,
         "meets_requirements": meets_rise & meets_over & ok,

@@ -32,7 +32,10 @@ def table4_markdown(metrics: dict[str, dict], cfg: dict) -> str:
     ]
     for key, (label, spec, paper) in PAPER_TABLE4.items():
         row = [label, spec, _cell(paper["NNFBL"]), _cell(paper["PID"])]
-        row += [_cell(metrics[n].get(key)) for n in names]
+        row += [
+            _cell(metrics[n].get(key)) + (" (partial)" if key == "J" and metrics[n].get("J_partial") else "")
+            for n in names
+        ]
         lines.append("| " + " | ".join(row) + " |")
     for key, label in (("meets_requirements", "Meets rise & overshoot"), ("status", "Status")):
         row = [label, "", "", ""] + [
@@ -46,6 +49,8 @@ def table4_markdown(metrics: dict[str, dict], cfg: dict) -> str:
         f"{cfg['reference']['times']} s to {cfg['reference']['levels']} m.",
         "The paper's control input is a percentage of the 10 V maximum; ours is peak |u| as a "
         f"percentage of u_max = {cfg['metrics'].get('u_max') or cfg['plant']['u_max']:g}.",
+        "A failed run (status not ok) is measured only up to its failure: its J is marked "
+        "(partial), and a step after the failure is n/a.",
         "",
     ]
     return "\n".join(lines)
