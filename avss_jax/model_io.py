@@ -163,7 +163,40 @@ def _read_sidecar(json_path: Path) -> dict[str, Any]:
             raise ModelFileError(f"{json_path}: invalid sidecar, missing key {key!r}")
     if sidecar["format_version"] != FORMAT_VERSION:
         raise ModelFileError(f"{json_path}: unsupported format_version {sidecar['format_version']!r}")
+    _check_sidecar(sidecar, json_path)
     return sidecar
+
+
+MAX_STRUCTURE = 10_000  # largest lag or width a sidecar may declare (the skeleton is built first)
+
+
+def _check_sidecar(sidecar: dict[str, Any], json_path: Path) -> None:
+    """Validate the sidecar's fields like config keys: one `ModelFileError` naming the field."""
+
+    def bad(field, what, v):
+        raise ModelFileError(f"{json_path}: {field}: {what}, got {v!r}")
+
+    fields = sidecar["structure"]
+    if isinstance(fields, dict):
+        for k, v in fields.items():
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= MAX_STRUCTURE:
+                bad(f"structure.{k}", f"must be an integer in 1..{MAX_STRUCTURE}", v)
+    scaling = sidecar["scaling"]
+    if not isinstance(scaling, dict) or set(scaling) != set(_SCALING_FIELDS):
+        bad("scaling", f"must be an object with exactly the keys {list(_SCALING_FIELDS)}", scaling)
+    for k in _SCALING_FIELDS:
+        v = scaling[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            bad(f"scaling.{k}", "must be a finite number", v)
+        if k.endswith("_std") and v <= 0:
+            bad(f"scaling.{k}", "must be > 0", v)
+    for k in ("dtype", "eqx_sha256"):
+        if not isinstance(sidecar[k], str):
+            bad(k, "must be a string", sidecar[k])
+    if sidecar.get("data_sha256") is not None and not isinstance(sidecar["data_sha256"], str):
+        bad("data_sha256", "must be a string or null", sidecar["data_sha256"])
+    if sidecar.get("config") is not None and not isinstance(sidecar["config"], dict):
+        bad("config", "must be an object", sidecar["config"])
 
 
 def _structure_from(sidecar: dict[str, Any], json_path: Path) -> NNIOLStructure:

@@ -128,3 +128,32 @@ def test_scaling_disagreement(saved):
     sidecar["scaling"]["y_std"] *= 2
     json_path.write_text(json.dumps(sidecar))
     _raises_naming(eqx_path.parent, json_path)
+
+
+@pytest.mark.parametrize(
+    "field, value, needle",
+    [
+        ("structure.n_af", 2.5, "structure.n_af: must be an integer"),
+        ("structure.hidden_g", 10**9, "structure.hidden_g: must be an integer in 1..10000"),
+        ("scaling.y_std", -1.0, "scaling.y_std: must be > 0"),
+        ("scaling.y_mean", float("nan"), "scaling.y_mean: must be a finite number"),
+        ("scaling.u_std", "1", "scaling.u_std: must be a finite number"),
+        ("dtype", 64, "dtype: must be a string"),
+        ("eqx_sha256", None, "eqx_sha256: must be a string"),
+        ("data_sha256", 7, "data_sha256: must be a string or null"),
+        ("config", "abc", "config: must be an object"),
+        ("config", [1], "config: must be an object"),
+    ],
+)
+def test_sidecar_fields_are_validated_like_config_keys(saved, field, value, needle):
+    """Issue 14: each sidecar field is checked for type and range, one line naming it."""
+    eqx_path, json_path = saved
+    sidecar = json.loads(json_path.read_text())
+    *head, last = field.split(".")
+    d = sidecar
+    for k in head:
+        d = d[k]
+    d[last] = value
+    json_path.write_text(json.dumps(sidecar))
+    msg = _raises_naming(eqx_path.parent, json_path)
+    assert needle in msg, msg

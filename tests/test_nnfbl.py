@@ -141,11 +141,11 @@ def test_cli_corrupt_or_missing_model_exits_2_one_line(saved, tmp_path, capsys):
 def test_shipped_models_run_reproducibly():
     import tomllib
 
-    from avss_jax.config import build
+    from avss_jax.config import absolutize_paths, build
     from avss_jax.simulate import simulate_jit
 
     with open("configs/paper.toml", "rb") as f:
-        raw = tomllib.load(f)
+        raw = absolutize_paths(tomllib.load(f), os.path.abspath("configs"))  # as avss run does
     raw["controllers"] = [c for c in raw["controllers"] if c["kind"] == "nnfbl"]
     assert {c["name"] for c in raw["controllers"]} == {"nnfbl", "nnfbl_rich"}
     raw["sim"]["t_final"] = 0.7

@@ -26,6 +26,7 @@ held (zero-order hold at `T_m`).
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import equinox as eqx
@@ -40,7 +41,7 @@ from ._base import AbstractController
 
 # Key -> (type, default), the `[[controllers]]` schema of kind "nnfbl" (avss_jax.config).
 CONFIG_SCHEMA = {
-    "model_file": (str, None),
+    "model_file": ("path", None),  # relative: to the config file's folder (avss_jax.cli)
     "poles": ("poles", [-60.0, -69.0]),
     "poles_domain": (str, "continuous"),
     "g_floor": (float, 0.3),
@@ -205,21 +206,44 @@ def _load(key: str, path: str):
         raise ConfigError(f"{key}: {e}") from None
     try:
         meta = json.loads(json_path.read_text()).get("config", {})
-        Ts_model = float(meta.get("Ts_model", 0.0)) if isinstance(meta, dict) else 0.0
-    except (OSError, ValueError, TypeError) as e:
-        raise ConfigError(f"{key}: {json_path}: cannot read Ts_model ({e})") from None
+    except (OSError, ValueError, AttributeError) as e:
+        raise ConfigError(f"{key}: {json_path}: cannot read the sidecar ({e})") from None
+    Ts_model = _sidecar_Ts_model(meta)
+    if isinstance(Ts_model, str):
+        raise ConfigError(f"{key}: {json_path}: {Ts_model}")
     out = (model, Ts_model)
     if stamp is not None:
         _CACHE[stamp] = out
     return out
 
 
-def _hold(key: str, Ts_model: float, Ts: float) -> int:
-    from ..config import ConfigError
+def _sidecar_Ts_model(meta) -> float | None | str:
+    """The sidecar's `config.Ts_model`, validated like a config key: `None` if absent (the model
+    then runs at the loop's `sim.Ts`), else a finite number > 0; an error message otherwise."""
+    if meta is None:
+        return None
+    if not isinstance(meta, dict):
+        return f"config: expected an object, got {type(meta).__name__} {meta!r}"
+    v = meta.get("Ts_model")
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        return f"config.Ts_model: must be a finite number of seconds > 0, got {v!r}"
+    return float(v)
 
-    if Ts_model <= 0:
+
+def _hold(key: str, Ts_model: float | None, Ts: float, where: str = "the model") -> int:
+    from ..config import MAX_SAMPLES, ConfigError
+
+    if Ts_model is None:
         return 1
-    hold = int(round(Ts_model / Ts))
+    ratio = Ts_model / Ts
+    if not ratio <= MAX_SAMPLES:
+        raise ConfigError(
+            f"{key}: {where}: config.Ts_model = {Ts_model:g} s is {ratio:.3g} loop samples "
+            f"(sim.Ts = {Ts:g} s), more than the maximum {MAX_SAMPLES}"
+        )
+    hold = int(round(ratio))
     if hold < 1 or abs(hold * Ts - Ts_model) > 1e-9 * Ts_model:
         raise ConfigError(
             f"{key}: the model's Ts_model = {Ts_model:g} s is not a multiple of sim.Ts = {Ts:g} s"
@@ -259,7 +283,9 @@ def from_config(c: dict, model, u_max: float, Ts: float) -> NNFBL:
     del model
     key = f"controllers.{c['name']}.model_file"
     nn, Ts_model = _load(key, c["model_file"])
-    hold = _hold(key, Ts_model, Ts)
+    from ..model_io import model_paths
+
+    hold = _hold(key, Ts_model, Ts, str(model_paths(c["model_file"])[1]))
     am = am_coefficients(c["poles"], c["poles_domain"], hold * Ts)
     return NNFBL(
         model=nn, am=jnp.asarray(am), g_floor=c["g_floor"], u_max=u_max, hold=hold, saturate=c["saturate"]
