@@ -84,6 +84,8 @@ _POSITIVE_INTS = (
     "n_restarts",
     "corr_lags",
 )
+MAX_ITER = 100_000  # identify.max_iter
+MAX_LM_BYTES = 4 * 2**30  # the LM Jacobians of all restarts (estimate in resolve_identify)
 
 
 def resolve_identify(section: dict, u_max: float) -> dict:
@@ -102,9 +104,20 @@ def resolve_identify(section: dict, u_max: float) -> dict:
             raise UserError(str(e)) from None
     for k, (_, default) in IDENTIFY_SCHEMA.items():
         out.setdefault(k, default)
+    from .config import MAX_SAMPLES
+
     for k in _POSITIVE_INTS:
         if out[k] < 1:
             raise UserError(f"identify.{k}: must be >= 1, got {out[k]}")
+    if out["seed"] < 0:
+        raise UserError(f"identify.seed: must be >= 0, got {out['seed']}")
+    if out["max_iter"] > MAX_ITER:
+        raise UserError(f"identify.max_iter: at most {MAX_ITER}, got {out['max_iter']}")
+    if out["n_samples"] * out["hold"] > MAX_SAMPLES:
+        raise UserError(
+            f"identify.n_samples: {out['n_samples']} x identify.hold {out['hold']} simulated samples, "
+            f"more than the maximum {MAX_SAMPLES} (config.MAX_SAMPLES)"
+        )
     if out["hold_max"] < out["hold_min"]:
         raise UserError(f"identify.hold_max: must be >= identify.hold_min, got {out['hold_max']}")
     if out["signal"] not in ("multilevel", "prbs"):
@@ -127,6 +140,17 @@ def resolve_identify(section: dict, u_max: float) -> dict:
     lag = max(out["n_af"], out["n_ag"], out["delay"] + out["n_bf"] - 1, out["delay"] + out["n_bg"] - 1)
     if min(out["train_fraction"], 1 - out["train_fraction"]) * n_model <= lag + out["corr_lags"] + 2:
         raise UserError(f"identify.n_samples: {n_model} is too few for the lags and the split")
+    # LM holds one (rows x parameters) float64 Jacobian per restart, plus its working copies.
+    n_phi_f = out["n_af"] + out["n_bf"] - 1
+    n_phi_g = out["n_ag"] + out["n_bg"] - 1
+    n_par = out["hidden_f"] * (n_phi_f + 2) + 1 + out["hidden_g"] * (n_phi_g + 2) + 1
+    est = 3 * 8 * out["n_restarts"] * out["n_samples"] * out["train_fraction"] * n_par
+    if est > MAX_LM_BYTES:
+        raise UserError(
+            f"identify.n_samples: {out['n_samples']} samples x {n_par} parameters x "
+            f"identify.n_restarts {out['n_restarts']} need ~{est / 2**30:.3g} GiB for Levenberg-Marquardt, "
+            f"more than {MAX_LM_BYTES / 2**30:.0f} GiB (lower n_samples, n_restarts or hidden_f/hidden_g)"
+        )
     return out
 
 

@@ -305,7 +305,8 @@ def _check_semantics(cfg):
     if round(n_samples) * sim["n_sub"] > MAX_SOLVER_STEPS:
         raise ConfigError(
             f"sim.n_sub: {round(n_samples)} samples x {sim['n_sub']} = "
-            f"{round(n_samples) * sim['n_sub']:.3g} solver steps, more than the maximum {MAX_SOLVER_STEPS:.0e}"
+            f"{round(n_samples) * sim['n_sub']:.3g} solver steps, more than the maximum "
+            f"{MAX_SOLVER_STEPS:.0e}"
         )
     for k in ("rtol", "atol", "travel_limit"):
         if sim[k] <= 0:

@@ -10,6 +10,32 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+PLOT_LIMIT = 1e12  # in plotted units: beyond it (or non-finite) a sample is not drawn
+
+
+def plottable(a, scale=1.0):
+    """`scale * a` as float64 with non-finite values and values beyond `PLOT_LIMIT` set to NaN
+    (not drawn): a diverged run (status `nonfinite`, e.g. `road.a = 1e308`) still gets its
+    figures, where matplotlib's tick computation would fail on such a range.
+    **Returns:** `(values, n_hidden)`."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        v = scale * np.asarray(a, dtype=np.float64)
+        bad = ~np.isfinite(v) | (np.abs(v) > PLOT_LIMIT)
+    v = np.where(bad, np.nan, v)
+    return v, int(np.sum(bad))
+
+
+def note_hidden(ax, n_hidden: int) -> None:
+    if n_hidden:
+        ax.text(
+            0.01,
+            0.02,
+            f"{n_hidden} samples not drawn (non-finite or beyond {PLOT_LIMIT:g})",
+            transform=ax.transAxes,
+            fontsize=7,
+            color="r",
+        )
+
 
 def _save(fig, path):
     fig.tight_layout()
@@ -20,7 +46,9 @@ def _save(fig, path):
 def road_figure(t, w, path):
     """The road profile (the paper's Fig. 3)."""
     fig, ax = plt.subplots(figsize=(6, 3))
-    ax.plot(t, 1e2 * np.asarray(w), "k")
+    w, hidden = plottable(w, 1e2)
+    ax.plot(t, w, "k")
+    note_hidden(ax, hidden)
     ax.set(xlabel="time [s]", ylabel="road height w [cm]", title="Road profile (Fig. 3)")
     ax.grid(alpha=0.3)
     _save(fig, path)
@@ -28,9 +56,13 @@ def road_figure(t, w, path):
 
 def travel_figure(t, y_ref, ys: dict, path, title="Suspension travel (Figs 6, 7)"):
     fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(t, 1e2 * np.asarray(y_ref), "k--", lw=1, label="reference")
+    ax.plot(t, plottable(y_ref, 1e2)[0], "k--", lw=1, label="reference")
+    hidden = 0
     for name, y in ys.items():
-        ax.plot(t, 1e2 * np.asarray(y), lw=1.2, label=name)
+        y, h = plottable(y, 1e2)
+        hidden += h
+        ax.plot(t, y, lw=1.2, label=name)
+    note_hidden(ax, hidden)
     ax.set(xlabel="time [s]", ylabel="travel y = x2 - x1 [cm]", title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -41,7 +73,9 @@ def control_figure(t, us: dict, u_max, path, title="Control input (Figs 8, 9)"):
     n = max(len(us), 1)
     fig, axes = plt.subplots(n, 1, figsize=(7, 2.2 * n), sharex=True, squeeze=False)
     for ax, (name, u) in zip(axes[:, 0], us.items()):
-        ax.plot(t, 1e3 * np.asarray(u), lw=0.8)
+        u, hidden = plottable(u, 1e3)
+        ax.plot(t, u, lw=0.8)
+        note_hidden(ax, hidden)
         ax.axhline(1e3 * u_max, color="r", lw=0.6, ls=":")
         ax.axhline(-1e3 * u_max, color="r", lw=0.6, ls=":")
         ax.set(ylabel=f"{name}\nu [mm spool]")
