@@ -1,12 +1,13 @@
 """`avss sweep CONFIG --out DIR`: run every controller of a config on every scenario of its
-`[sweep]` (spec: `avss_jax.sweep`), chunk by chunk, resumably.
+`[sweep]` (spec: `avss_jax.sweep`), chunk by chunk, resumably, on one or several processes.
 
 Writes into `DIR`:
 
 - `chunks/chunk_NNNNN.npz`: each completed chunk, written atomically (temporary file, then
   `os.replace`) with the sweep's spec hash and its scenario values. A re-run reuses every chunk
   whose hash, index and values match and whose contents are complete; anything else (a chunk of
-  another sweep, a truncated or corrupt file) is recomputed. `--fresh` discards them all.
+  another sweep, a truncated or corrupt file) is recomputed. `chunks/spec.json` names the sweep
+  the folder holds.
 - `sweep.csv`: one row per scenario and controller: `scenario`, the swept keys (named like
   `--set` keys), `controller`, every metric of `metrics.json` (same names) and `status` (its
   name). Floats are written with `repr` (they round-trip exactly; `--set key=VALUE` with the
@@ -14,25 +15,62 @@ Writes into `DIR`:
 - `sweep.parquet`: the same table in Apache Parquet (pyarrow; columnar and compressed), for large
   sweeps: `pyarrow.parquet.read_table(path)`, `pandas.read_parquet(path)`, polars or DuckDB.
 - `summary.json`: per controller, the worst case, percentiles and failure counts
-  (`avss_jax.sweep.summarize`); `sweep_info.json`: devices, chunk timings and reuse.
+  (`avss_jax.sweep.summarize`); `sweep_info.json`: devices, processes, chunk timings and reuse.
 - `config.toml`: the resolved config; `figures/`: heatmaps, distributions, side by side.
 
 The table and summary depend only on the config: an interrupted sweep, re-run, gives files
-identical to those of an uninterrupted one, on any number of devices.
+identical to those of an uninterrupted one, on any number of devices or processes.
+
+**One sweep per folder.** The writing process holds an exclusive `fcntl.flock` on
+`DIR/.avss-sweep.lock` (which names its pid and host) for the whole run: a second sweep into a
+busy folder is refused (exit 2, naming the holder). A folder holding another sweep (another
+`chunks/spec.json` hash: other config, scenarios, chunk size or JAX version) is refused unless
+`--fresh`, which discards its chunks and outputs. `--out` is checked before any work: an empty
+path, an existing file, a path under a file, an unwritable location and a non-empty folder that
+`avss sweep` did not write are refused with one line (exit 2).
+
+**Several processes** (`jax.distributed`). Every process runs the same command. With
+`--coordinator HOST:PORT --num-processes N --process-id I`, or with none of them under a
+launcher JAX detects (SLURM `srun`, Open MPI `mpirun`), the processes join one JAX runtime:
+`jax.devices()` spans all of them and each chunk is split over every device (process `I`
+computes its own rows). Process 0 alone reads and writes `DIR` (the others never touch it) and
+decides which chunks are still to do; the others print which shard they ran. On CPU the
+cross-process gathers use gloo (`jax_cpu_collectives_implementation = "gloo"`, set here unless
+`JAX_CPU_COLLECTIVES_IMPLEMENTATION` names another). Timeouts passed to
+`jax.distributed.initialize`: `INIT_TIMEOUT_S` for every process to connect,
+`HEARTBEAT_TIMEOUT_S` after which a silent process is declared dead, `SHUTDOWN_TIMEOUT_S` for
+the final barrier. When a process dies, the others fail at their next gather (the peer's
+sockets close) and exit 1 with one line naming the chunk; a process that hangs without dying is
+declared dead by the coordinator after `HEARTBEAT_TIMEOUT_S` and JAX then terminates the others
+itself (its own message, exit code 134). Re-running the same command resumes from the stored
+chunks.
 """
 
 from __future__ import annotations
 
 import csv
+import fcntl
 import glob
 import json
 import os
+import shutil
+import socket
 import sys
 import time
+import traceback
 
 import numpy as np
 
-from .cli import AtomicDir, UserError, add_config_args, read_config, write_toml
+from .cli import UserError, add_config_args, read_config, write_toml
+
+# Passed to `jax.distributed.initialize` (its defaults in jax 0.10.2: 300, 100, 300 s).
+INIT_TIMEOUT_S = 300  # every process must have connected by then (staggered job starts)
+HEARTBEAT_TIMEOUT_S = 30  # a process silent this long is dead; the others are then stopped
+SHUTDOWN_TIMEOUT_S = 60  # the final barrier, reached by all once the last chunk is gathered
+
+LOCK_NAME = ".avss-sweep.lock"
+TMP_NAME = ".avss-sweep-tmp"  # the final outputs are written here, then moved in
+OUTPUTS = ("config.toml", "sweep.csv", "sweep.parquet", "summary.json", "sweep_info.json")
 
 
 def add_parser(subparsers):
@@ -54,8 +92,29 @@ def add_parser(subparsers):
         metavar="N",
         help="compute at most N new chunks, then stop (re-run to resume)",
     )
-    p.add_argument("--fresh", action="store_true", help="discard stored chunks and start again")
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="discard the stored chunks and outputs in --out (also those of another sweep)",
+    )
     p.add_argument("--no-figures", action="store_true", help="skip the figures")
+    g = p.add_argument_group(
+        "several processes (jax.distributed.initialize)",
+        "Run the same command in every process. Under SLURM (srun) or Open MPI (mpirun) JAX "
+        "detects all three; elsewhere give all three (--num-processes 1 forces one process). "
+        "Process 0 alone writes --out; the others print the shard they ran. CPU processes "
+        "gather with gloo. Timeouts: connect "
+        f"{INIT_TIMEOUT_S} s, heartbeat {HEARTBEAT_TIMEOUT_S} s, shutdown {SHUTDOWN_TIMEOUT_S} s; "
+        "if a process dies the others exit 1 with one line; re-run to resume.",
+    )
+    g.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        default=None,
+        help="address of process 0, where it serves the coordinator (a free port there)",
+    )
+    g.add_argument("--num-processes", type=int, metavar="N", default=None, help="number of processes")
+    g.add_argument("--process-id", type=int, metavar="I", default=None, help="this process, 0..N-1")
     return p
 
 
@@ -63,9 +122,89 @@ def _log(msg):
     print(f"[avss sweep] {msg}", file=sys.stderr, flush=True)
 
 
+# --------------------------------------------------------------------------------------------
+# The output folder
+
+
+def check_out(out: str) -> str:
+    """Check `--out` before any work (no file is created); raises `UserError` naming it.
+
+    Refused: an empty path, an existing file, a path under a file, a location that cannot be
+    written (`os.access`; root passes it, so the lock file's creation in `SweepLock` is the
+    write probe), and a non-empty folder that `avss sweep` did not write (neither
+    `chunks/spec.json` nor the lock file). **Returns:** the absolute path.
+    """
+    if not out or not out.strip():
+        raise UserError("--out: empty path (name an output folder)")
+    path = os.path.abspath(out)
+    if os.path.lexists(path) and not os.path.exists(path):
+        raise UserError(f"{out}: a broken symbolic link")
+    if os.path.exists(path):
+        if not os.path.isdir(path):
+            raise UserError(f"{out}: exists and is not a folder")
+        try:
+            names = set(os.listdir(path))
+        except OSError as e:
+            raise UserError(f"{out}: cannot read the folder ({e.strerror or e})") from None
+        ours = LOCK_NAME in names or os.path.isfile(os.path.join(path, "chunks", "spec.json"))
+        if names and not ours:
+            raise UserError(
+                f"{out}: a non-empty folder that avss sweep did not write (no chunks/spec.json); "
+                "choose another --out"
+            )
+        where = path
+    else:
+        where = os.path.dirname(path)
+        while not os.path.lexists(where):
+            where = os.path.dirname(where)
+        if not os.path.isdir(where):
+            raise UserError(f"{out}: {where} is a file, not a folder")
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise UserError(f"{out}: cannot write in {where} (permission denied)")
+    return path
+
+
+class SweepLock:
+    """One sweep per folder: an exclusive `fcntl.flock` on `DIR/.avss-sweep.lock`, held until
+    `release` (or the process's exit: the kernel drops it, so a killed sweep leaves no stale
+    lock). The file names the holder (`pid PID on HOST since TIME`)."""
+
+    def __init__(self, folder: str, shown: str | None = None):
+        self.folder = folder
+        self.shown = shown or folder
+        self.path = os.path.join(folder, LOCK_NAME)
+        self.fd = None
+
+    def acquire(self) -> SweepLock:
+        try:  # the write probe: root passes os.access, not a read-only mount or /sys
+            os.makedirs(self.folder, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise UserError(f"{self.shown}: cannot write there ({e.strerror or e})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 4096).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise UserError(
+                f"{self.shown}: another sweep is writing into this folder ({holder}); "
+                "wait for it or choose another --out"
+            ) from None
+        os.ftruncate(fd, 0)
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
+        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode())
+        self.fd = fd
+        return self
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing drops the flock; the file stays as the folder's mark
+            self.fd = None
+
+
 class ChunkStore:
     """The completed chunks of one sweep in `DIR/chunks`. File I/O only; the numbers come from
-    `avss_jax.sweep.ChunkRunner`."""
+    `avss_jax.sweep.ChunkRunner`. Used by process 0 alone, under the `SweepLock`."""
 
     def __init__(self, folder: str, plan):
         self.folder = folder
@@ -74,22 +213,43 @@ class ChunkStore:
     def path(self, i: int) -> str:
         return os.path.join(self.folder, f"chunk_{i:05d}.npz")
 
-    def prepare(self, fresh: bool) -> None:
-        """Create the folder; discard chunks of another sweep (by the stored spec hash)."""
-        os.makedirs(self.folder, exist_ok=True)
+    def stored_hash(self) -> str | None:
+        """The spec hash in `spec.json`: None if there is none, "" if it is unreadable."""
         spec = os.path.join(self.folder, "spec.json")
-        old = None
+        if not os.path.exists(spec):
+            return None
         try:
             with open(spec) as f:
-                old = json.load(f).get("spec_hash")
-        except (OSError, ValueError, AttributeError):
-            pass
+                return str(json.load(f)["spec_hash"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return ""
+
+    def prepare(self, fresh: bool, shown: str) -> None:
+        """Refuse a folder of another sweep (unless `fresh`), remove what `fresh` discards and
+        what a killed run left (temporary files), and record this sweep in `spec.json`."""
+        old = self.stored_hash()
         stale = sorted(glob.glob(os.path.join(self.folder, "chunk_*.npz")))
-        if stale and (fresh or old != self.plan.spec_hash):
-            why = "--fresh" if fresh else "they belong to another sweep"
-            _log(f"discarding {len(stale)} stored chunks ({why})")
+        if old is not None and old != self.plan.spec_hash and not fresh:
+            what = "an unreadable chunks/spec.json" if old == "" else f"another sweep ({old[:12]})"
+            raise UserError(
+                f"{shown}: holds {what}, not this one ({self.plan.spec_hash[:12]}: config, "
+                "scenarios, chunk size or JAX version differ); use --fresh to discard it, or "
+                "another --out"
+            )
+        out = os.path.dirname(self.folder)
+        if fresh:
+            if stale:
+                _log(f"discarding {len(stale)} stored chunks (--fresh)")
             for p in stale:
                 os.remove(p)
+            for name in OUTPUTS:
+                if os.path.exists(os.path.join(out, name)):
+                    os.remove(os.path.join(out, name))
+            shutil.rmtree(os.path.join(out, "figures"), ignore_errors=True)
+        for p in glob.glob(os.path.join(self.folder, "*.tmp")):  # a killed `save`
+            os.remove(p)
+        shutil.rmtree(os.path.join(out, TMP_NAME), ignore_errors=True)  # a killed final write
+        os.makedirs(self.folder, exist_ok=True)
         meta = {
             "spec_hash": self.plan.spec_hash,
             "n_scenarios": self.plan.n_scenarios,
@@ -98,7 +258,7 @@ class ChunkStore:
             "keys": list(self.plan.keys),
             "controllers": list(self.plan.controllers),
         }
-        _atomic_write(spec, json.dumps(meta, indent=2).encode())
+        _atomic_write(os.path.join(self.folder, "spec.json"), json.dumps(meta, indent=2).encode())
 
     def load(self, i: int):
         """Chunk `i`'s host results if stored and trustworthy, else None (with the reason)."""
@@ -178,53 +338,288 @@ def write_parquet(path: str, cols: dict) -> None:
     pq.write_table(pa.table({n: np.asarray(v) for n, v in cols.items()}), path)
 
 
+def write_outputs(out: str, cfg, plan, cols, summary, info, figures: bool) -> None:
+    """The final files, written into `DIR/.avss-sweep-tmp/` and then moved in (`os.replace`
+    per file; `figures/` replaced as a whole), so a kill leaves the old files or the new ones.
+    Not `cli.AtomicDir`: that replaces the whole folder, and this one keeps its chunks."""
+    tmp = os.path.join(out, TMP_NAME)
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    write_toml(os.path.join(tmp, "config.toml"), cfg)
+    write_csv(os.path.join(tmp, "sweep.csv"), cols)
+    write_parquet(os.path.join(tmp, "sweep.parquet"), cols)
+    with open(os.path.join(tmp, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    with open(os.path.join(tmp, "sweep_info.json"), "w") as f:
+        json.dump(info, f, indent=2)
+    if figures:
+        from .plotting_sweep import write_sweep_figures
+
+        write_sweep_figures(os.path.join(tmp, "figures"), plan, cols)
+    for name in OUTPUTS:
+        os.replace(os.path.join(tmp, name), os.path.join(out, name))
+    if figures:
+        old = os.path.join(out, "figures")
+        if os.path.lexists(old):
+            os.rename(old, os.path.join(tmp, "figures-old"))
+        os.rename(os.path.join(tmp, "figures"), old)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
 def _fmt_s(s: float) -> str:
     s = max(0.0, s)
     return f"{s:.0f}s" if s < 60 else f"{int(s // 60)}m{int(s % 60):02d}s"
 
 
+# --------------------------------------------------------------------------------------------
+# Several processes
+
+
+def _launcher_processes() -> int | None:
+    """The process count a launcher that JAX detects announces (SLURM's `srun`, Open MPI's
+    `mpirun`), or None. The variables are those JAX's own cluster detection reads. A batch
+    script run outside `srun` may announce the job's task count: the missing processes then never
+    connect and the sweep stops after `INIT_TIMEOUT_S` (use `srun`, or `--num-processes 1`)."""
+    env = os.environ
+    slurm = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
+    if all(k in env for k in slurm):
+        return _env_int("SLURM_NTASKS")
+    if "OMPI_MCA_orte_hnp_uri" in env and "OMPI_COMM_WORLD_SIZE" in env:
+        return _env_int("OMPI_COMM_WORLD_SIZE")
+    return None
+
+
+def _env_int(name: str) -> int | None:
+    try:
+        return int(os.environ[name])
+    except ValueError:
+        return None
+
+
+def distributed_args(args) -> dict | None:
+    """The `jax.distributed.initialize` arguments that `--coordinator/--num-processes/
+    --process-id` (or a detected launcher) ask for; None for one process. Raises `UserError`."""
+    coord, n, pid = args.coordinator, args.num_processes, args.process_id
+    if coord is None and n is None and pid is None:
+        launched = _launcher_processes()
+        return {} if launched is not None and launched > 1 else None
+    if n is not None and n < 1:
+        raise UserError(f"--num-processes: must be >= 1, got {n}")
+    if n == 1 and coord is None and pid in (None, 0):
+        return None
+    if coord is not None:
+        host, sep, port = coord.rpartition(":")
+        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise UserError(f"--coordinator: expected HOST:PORT (a port 1-65535), got {coord!r}")
+    if pid is not None and pid < 0:
+        raise UserError(f"--process-id: must be >= 0, got {pid}")
+    if n is not None and pid is not None and pid >= n:
+        raise UserError(f"--process-id: must be < --num-processes ({n}), got {pid}")
+    given = {"--coordinator": coord or os.environ.get("JAX_COORDINATOR_ADDRESS"), "--num-processes": n}
+    given["--process-id"] = pid
+    missing = [flag for flag, v in given.items() if v is None]
+    if missing and _launcher_processes() is None:
+        raise UserError(f"{', '.join(missing)}: required with the others (no SLURM/MPI launcher detected)")
+    return {"coordinator_address": coord, "num_processes": n, "process_id": pid}
+
+
+# Run in place of this process by `restart_distributed`: `jax.distributed.initialize` must come
+# before any JAX backend exists, and `import avss_jax` creates one (Module defaults are arrays).
+_BOOT = r"""
+import json, os, sys
+spec = json.loads(os.environ.pop("AVSS_SWEEP_PROCESSES"))
+import jax
+if spec["gloo"]:
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+try:
+    jax.distributed.initialize(**spec["kw"])
+except (ValueError, TypeError) as e:
+    print("avss: error: jax.distributed.initialize: " + str(e).splitlines()[0], file=sys.stderr)
+    sys.exit(2)
+from avss_jax.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def restart_distributed(args, kw: dict) -> None:
+    """Replace this process (`os.execve`, same pid) by one that first calls
+    `jax.distributed.initialize(**kw)` with the stated timeouts (and gloo for CPU gathers),
+    then runs the same command line. Only when this process was started with that command line:
+    a caller of `cli.main([...])` in Python gets a `UserError` instead."""
+    from .cli import make_parser
+
+    try:
+        same = make_parser().parse_args(sys.argv[1:]) == args
+    except SystemExit:
+        same = False
+    if not same:
+        raise UserError(
+            "several processes: run `avss sweep ...` as a command (jax.distributed must start "
+            "before JAX, and JAX is already running in this Python process)"
+        )
+    spec = {
+        # jax 0.10.2 defaults to gloo already; older releases had none (CPU processes could not
+        # gather), so it is set explicitly. It affects only the CPU backend.
+        "gloo": not os.environ.get("JAX_CPU_COLLECTIVES_IMPLEMENTATION"),
+        "kw": dict(
+            kw,
+            initialization_timeout=INIT_TIMEOUT_S,
+            heartbeat_timeout_seconds=HEARTBEAT_TIMEOUT_S,
+            shutdown_timeout_seconds=SHUTDOWN_TIMEOUT_S,
+        ),
+    }
+    env = dict(os.environ, AVSS_SWEEP_PROCESSES=json.dumps(spec))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, "-c", _BOOT, *sys.argv[1:]], env)
+
+
+def _first_line(e: BaseException) -> str:
+    text = " ".join(str(e).split("\n")[:1]).strip()
+    return text[:300] or type(e).__name__
+
+
+def _abort(code: int, msg: str) -> None:
+    """End a process of a multi-process run now: one line, then `os._exit`, which skips JAX's
+    exit-time shutdown barrier (it would wait `SHUTDOWN_TIMEOUT_S` for a dead peer, then abort
+    with a C++ stack trace). The kernel releases the folder lock."""
+    sys.stdout.flush()
+    print(msg, file=sys.stderr, flush=True)
+    os._exit(code)
+
+
+def _shard_rows(runner) -> str:
+    """The rows of each chunk this process computes, e.g. `rows 2:4 of each chunk of 4`."""
+    shape = (runner.shape, len(runner.plan.keys))
+    idx = runner.batch_sharding.addressable_devices_indices_map(shape)
+    rows = sorted((s[0].start or 0, s[0].stop or runner.shape) for s in idx.values())
+    spans = ", ".join(f"{a}:{b}" for a, b in rows)
+    return f"rows {spans} of each chunk of {runner.shape}"
+
+
+# --------------------------------------------------------------------------------------------
+# The command
+
+
 def run(args) -> int:
-    import jax
-
-    from . import sweep as S
-
-    cfg = read_config(args.config, args.set)
-    if "sweep" not in cfg:
-        raise UserError(f"{args.config}: no [sweep] section (see `avss_jax.sweep` for the format)")
     if args.chunk_size is not None and args.chunk_size < 1:
         raise UserError(f"--chunk-size: must be >= 1, got {args.chunk_size}")
     if args.max_chunks is not None and args.max_chunks < 0:
         raise UserError(f"--max-chunks: must be >= 0, got {args.max_chunks}")
-    out = os.path.abspath(args.out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise UserError(f"{args.out}: exists and is not a folder")
+    if not args.out or not args.out.strip():
+        raise UserError("--out: empty path (name an output folder)")
+    dist = distributed_args(args)
+    cfg = read_config(args.config, args.set)
+    if "sweep" not in cfg:
+        raise UserError(f"{args.config}: no [sweep] section (see `avss_jax.sweep` for the format)")
+    import jax
+
+    if dist is not None and not jax.distributed.is_initialized():
+        restart_distributed(args, dist)
+
+    from .config import ConfigError
+
+    n_proc, me = jax.process_count(), jax.process_index()
+    if n_proc == 1:
+        return _sweep(args, cfg)
+    # Several processes: the others wait on this one in a gather, so every way out ends the
+    # process at once with one line (see `_abort`), except the user errors that every process
+    # raises together (a bad spec; process 0's refusal, shared before any chunk).
+    try:
+        return _sweep(args, cfg)
+    except (UserError, ConfigError):
+        raise
+    except KeyboardInterrupt:
+        _abort(130, "avss: interrupted")
+    except BaseException as e:
+        # A dead peer surfaces in the next gather as a JaxRuntimeError, or as a ValueError when
+        # it breaks the gather's first call ("UNKNOWN: Gloo AllGather failed: ... Connection
+        # reset by peer"): one line, no traceback.
+        if isinstance(e, jax.errors.JaxRuntimeError) or "Gloo" in str(e):
+            _abort(
+                1,
+                f"avss: error: process {me}/{n_proc}: lost the other processes "
+                f"({_first_line(e)}); the chunks done so far are stored: run the same command "
+                "again to resume",
+            )
+        from . import cli
+
+        terminated = getattr(cli, "Terminated", None)  # SIGTERM/SIGHUP, where cli.main has it
+        if terminated is not None and isinstance(e, terminated) and e.args:
+            _abort(128 + int(e.args[0]), f"avss: terminated (signal {e.args[0]})")
+        traceback.print_exc()  # a bug: its traceback, then end now
+        _abort(1, f"avss: error: process {me}/{n_proc}: {type(e).__name__}: {_first_line(e)}")
+
+
+def _sweep(args, cfg) -> int:
+    import jax
+
+    from . import sweep as S
+
+    n_proc, me = jax.process_count(), jax.process_index()
+    writer = me == 0
+    refusal = out = None
+    if writer:
+        try:
+            out = check_out(args.out)
+        except UserError as e:
+            if n_proc == 1:
+                raise
+            refusal = e
     plan = S.plan_sweep(cfg, args.chunk_size)
+    lock = store = None
+    stored = [(None, None)] * plan.n_chunks
+    try:
+        if writer and refusal is None:
+            try:
+                lock = SweepLock(out, args.out).acquire()
+                store = ChunkStore(os.path.join(out, "chunks"), plan)
+                store.prepare(args.fresh, args.out)
+            except UserError as e:
+                if n_proc == 1:
+                    raise
+                refusal = e
+            else:
+                stored = [store.load(i) for i in range(plan.n_chunks)]
+        done = np.array([h is not None for h, _ in stored])
+        if n_proc > 1:
+            # Every process must run the same chunks (they are collective): process 0, which
+            # owns the folder, decides, and shares its refusal before any work.
+            from jax.experimental import multihost_utils
+
+            gate = np.concatenate([[refusal is not None], done]).astype(np.int32)
+            gate = np.asarray(multihost_utils.broadcast_one_to_all(gate))
+            if refusal is not None:
+                raise refusal
+            if gate[0]:
+                raise UserError(f"process {me}/{n_proc}: process 0 refused the sweep (see its message)")
+            done = gate[1:].astype(bool)
+        return _chunks(args, cfg, plan, store, stored, done, out, n_proc, me)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _chunks(args, cfg, plan, store, stored, done, out, n_proc, me) -> int:
+    import jax
+
+    from . import sweep as S
+
+    writer = me == 0
     runner = S.ChunkRunner(plan)
-    writer = jax.process_index() == 0
     nc = len(plan.controllers)
     devs = runner.devices
     _log(
         f"{plan.n_scenarios} scenarios x {nc} controllers ({', '.join(plan.controllers)}) over "
         f"{', '.join(plan.keys)}; {plan.n_chunks} chunks of {plan.chunk_size} "
         f"(compiled shape {runner.shape}) on {len(devs)} {devs[0].platform} device(s)"
-        + (f", {jax.process_count()} processes" if jax.process_count() > 1 else "")
+        + (f", {n_proc} processes (this is process {me})" if n_proc > 1 else "")
     )
-    store = ChunkStore(os.path.join(out, "chunks"), plan)
-    if writer:
-        store.prepare(args.fresh)
     results: dict[int, dict] = {}
     reused = computed = n_computed = 0
     timings = []
     t_start = time.perf_counter()
     stopped = False
-    stored = [store.load(i) if writer else (None, None) for i in range(plan.n_chunks)]
-    done = np.array([h is not None for h, _ in stored])
-    if jax.process_count() > 1:
-        # Every process must run the same chunks (they are collective): process 0, which owns
-        # the files, decides.
-        from jax.experimental import multihost_utils
-
-        done = np.asarray(multihost_utils.broadcast_one_to_all(done))
     for i in range(plan.n_chunks):
         host, why = stored[i]
         if done[i]:
@@ -244,7 +639,7 @@ def run(args) -> int:
         dt = time.perf_counter() - t0
         if writer:
             store.save(i, values, host)
-        results[i] = host
+            results[i] = host
         computed += 1
         n_computed += m
         timings.append(dt)
@@ -259,15 +654,24 @@ def run(args) -> int:
             + (" incl. compile" if computed == 1 else "")
             + f"; failed runs {sum(fails.values())}; ETA {_fmt_s(eta)}"
         )
+    if n_proc > 1:
+        # All meet here, once the last gather is done; process 0 then writes alone. (At exit
+        # the others would wait for it at this barrier, and time out on a long write.)
+        jax.distributed.shutdown()
     if reused:
         _log(f"reused {reused} stored chunk(s) of this sweep")
-    if stopped or (writer and len(results) < plan.n_chunks):
+    if stopped:
         _log(
-            f"stopped after {computed} new chunk(s) (--max-chunks): {len(results)}/{plan.n_chunks} "
-            f"done; re-run the same command to resume"
+            f"stopped after {computed} new chunk(s) (--max-chunks): {reused + computed}/"
+            f"{plan.n_chunks} done; re-run the same command to resume"
         )
         return 0
     if not writer:
+        _log(
+            f"process {me}/{n_proc}: ran {_shard_rows(runner)} on "
+            f"{', '.join(str(d) for d in runner.mesh.local_devices)} for {computed} chunk(s) "
+            f"({reused} already stored); process 0 writes {args.out}"
+        )
         return 0
     cols = S.assemble(plan, [results[i] for i in range(plan.n_chunks)])
     summary = S.summarize(plan, cols)
@@ -275,7 +679,7 @@ def run(args) -> int:
     info = {
         "devices": [str(d) for d in devs],
         "n_devices": len(devs),
-        "process_count": jax.process_count(),
+        "process_count": n_proc,
         "chunks_computed": computed,
         "chunks_reused": reused,
         "compiled_chunk_shape": runner.shape,
@@ -283,18 +687,7 @@ def run(args) -> int:
         "wall_s": wall,
         "runs_per_s": n_computed * nc / sum(timings) if timings else None,
     }
-    with AtomicDir(out) as tmp:
-        write_toml(os.path.join(tmp, "config.toml"), cfg)
-        write_csv(os.path.join(tmp, "sweep.csv"), cols)
-        write_parquet(os.path.join(tmp, "sweep.parquet"), cols)
-        with open(os.path.join(tmp, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=2)
-        with open(os.path.join(tmp, "sweep_info.json"), "w") as f:
-            json.dump(info, f, indent=2)
-        if not args.no_figures:
-            from .plotting_sweep import write_sweep_figures
-
-            write_sweep_figures(os.path.join(tmp, "figures"), plan, cols)
+    write_outputs(out, cfg, plan, cols, summary, info, not args.no_figures)
     for name, d in summary["controllers"].items():
         j = d["metrics"]["J"]
         worst = "n/a" if j.get("worst") is None else f"{j['worst']:.4g}"
