@@ -226,7 +226,7 @@ def _probe_writable(folder: str, out: str) -> None:
     if not os.access(folder, os.W_OK | os.X_OK):
         raise UserError(f"{out}: cannot write in {folder} (permission denied)")
     try:
-        os.rmdir(tempfile.mkdtemp(prefix=".avss-probe-", dir=folder))
+        os.rmdir(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}-probe-", dir=folder))
     except OSError as e:
         raise UserError(f"{out}: cannot write in {folder} ({e.strerror or e})") from None
 
