@@ -78,14 +78,18 @@ SPREAD_KEYS = (
 )
 
 
+def _finite(v) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
 def spread(members: dict[str, Array], nominal_meets: bool) -> dict:
     """min / median / max of each metric over the members (NaN, i.e. a step that never rose, counts
-    as +inf: the worst), the number meeting the requirements, and the verdict."""
+    as +inf: the worst; reported as None), the number meeting the requirements, and the verdict."""
     out = {"n": int(np.shape(members["J"])[0])}
     for k in SPREAD_KEYS:
         a = np.asarray(members[k], dtype=float)
         a = np.where(np.isnan(a), np.inf, a)
-        out[k] = {"min": float(np.min(a)), "median": float(np.median(a)), "max": float(np.max(a))}
+        out[k] = {q: _finite(f(a)) for q, f in (("min", np.min), ("median", np.median), ("max", np.max))}
     meets = np.asarray(members["meets_requirements"], dtype=bool)
     ok = np.asarray(members["status"]) == 0
     out["n_meet"] = int(meets.sum())

@@ -20,6 +20,23 @@ def _cell(v):
     return f"{v:.4g}"
 
 
+def _range(m: dict, key: str) -> str:
+    """` [min, max]` of the metric over the run's ensemble (`avss_jax.ensemble.spread`), if any."""
+    e = (m.get("ensemble") or {}).get(key)
+    return "" if e is None else f" [{_cell(e['min'])}, {_cell(e['max'])}]"
+
+
+def _ensemble_note(ens) -> list[str]:
+    e = next((e for e in ens if e), None)
+    if e is None:
+        return []
+    return [
+        f"[min, max]: over an ensemble of {e['n']} runs with the plant parameters and the initial "
+        f"state perturbed by {e['rel']:g} relative (seed {e['seed']}); 'met' = the nominal run and "
+        "every member meet rise and overshoot, 'fragile' = some do, 'not met' = none does."
+    ]
+
+
 def table4_markdown(metrics: dict[str, dict], cfg: dict) -> str:
     """Markdown: one row per Table 4 metric; paper columns, then one column per controller."""
     names = list(metrics)
@@ -33,7 +50,9 @@ def table4_markdown(metrics: dict[str, dict], cfg: dict) -> str:
     for key, (label, spec, paper) in PAPER_TABLE4.items():
         row = [label, spec, _cell(paper["NNFBL"]), _cell(paper["PID"])]
         row += [
-            _cell(metrics[n].get(key)) + (" (partial)" if key == "J" and metrics[n].get("J_partial") else "")
+            _cell(metrics[n].get(key))
+            + (" (partial)" if key == "J" and metrics[n].get("J_partial") else "")
+            + _range(metrics[n], key)
             for n in names
         ]
         lines.append("| " + " | ".join(row) + " |")
@@ -42,6 +61,11 @@ def table4_markdown(metrics: dict[str, dict], cfg: dict) -> str:
             str(_cell(metrics[n].get(key)) if key != "status" else metrics[n]["status"]) for n in names
         ]
         lines.append("| " + " | ".join(row) + " |")
+    ens = [metrics[n].get("ensemble") for n in names]
+    if any(ens):
+        row = ["Ensemble: members meeting", "", "", ""]
+        row += [f"{e['n_meet']}/{e['n']}: {e['verdict']}" if e else "" for e in ens]
+        lines.append("| " + " | ".join(row) + " |")
     kinds = ", ".join(f"{c['name']} = {c['kind']}" for c in cfg["controllers"])
     lines += [
         "",
@@ -49,6 +73,7 @@ def table4_markdown(metrics: dict[str, dict], cfg: dict) -> str:
         f"{cfg['reference']['times']} s to {cfg['reference']['levels']} m.",
         "The paper's control input is a percentage of the 10 V maximum; ours is peak |u| as a "
         f"percentage of u_max = {cfg['metrics'].get('u_max') or cfg['plant']['u_max']:g}.",
+        *_ensemble_note(ens),
         "A failed run (status not ok) is measured only up to its failure: its J is marked "
         "(partial), and a step after the failure is n/a.",
         "",
