@@ -48,9 +48,11 @@ chunks.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import fcntl
 import glob
+import io
 import json
 import os
 import shutil
@@ -448,8 +450,9 @@ def restart_distributed(args, kw: dict) -> None:
     a caller of `cli.main([...])` in Python gets a `UserError` instead."""
     from .cli import make_parser
 
-    try:
-        same = make_parser().parse_args(sys.argv[1:]) == args
+    try:  # argparse reports a mismatch on stderr: not this command's message
+        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+            same = make_parser().parse_args(sys.argv[1:]) == args
     except SystemExit:
         same = False
     if not same:

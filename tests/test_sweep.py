@@ -12,6 +12,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -390,3 +391,181 @@ def test_shipped_configs_smoke(name, n, sets, tmp_path):
     assert table.column_names == list(rows[0]) and table.num_rows == len(rows)
     np.testing.assert_array_equal(table.column("J").to_numpy(), [float(r["J"]) for r in rows])
     assert {r["status"] for r in rows} <= set(STATUS_NAMES.values())
+
+
+# --------------------------------------------------------------------------------------------
+# --out checks, the folder lock and the multi-process flags (issues 14 and 16)
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("avss: error: "), err
+    return err
+
+
+def _sweep_into(ref, out, *extra) -> int:
+    return cli.main(["sweep", ref[0], "--out", str(out), "--no-figures", *extra])
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("empty", "--out: empty path"),
+        ("file", "exists and is not a folder"),
+        ("under_file", "is a file, not a folder"),
+        ("broken_link", "a broken symbolic link"),
+        ("sys", "cannot write"),  # /sys: refused to root too (mkdir there is EPERM)
+        ("read_only", "cannot write"),  # mode 555 (root may write there: then /sys stands in)
+        ("foreign", "a non-empty folder that avss sweep did not write"),
+        ("avss_run", "a non-empty folder that avss sweep did not write"),
+    ],
+)
+def test_bad_out_refused_before_any_work(case, message, ref, tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    out = {
+        "empty": "",
+        "file": str(f),
+        "under_file": str(f / "sub" / "out"),
+        "broken_link": str(tmp_path / "link"),
+        "sys": "/sys/avss_sweep_test/out",
+        "read_only": str(tmp_path / "ro" / "out"),
+        "foreign": str(tmp_path / "foreign"),
+        "avss_run": str(tmp_path / "run"),
+    }[case]
+    if case == "broken_link":
+        os.symlink(tmp_path / "nowhere", out)
+    if case == "read_only":
+        (tmp_path / "ro").mkdir()
+        os.chmod(tmp_path / "ro", 0o555)
+        if os.access(tmp_path / "ro", os.W_OK):  # root: the folder is writable to it
+            out, message = "/sys/avss_sweep_test/out", "cannot write"
+    if case == "foreign":
+        os.mkdir(out)
+        (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    if case == "avss_run":  # an `avss run` folder is not a sweep's
+        os.mkdir(out)
+        for name in ("metrics.json", "config.toml", ".avss"):
+            (tmp_path / "run" / name).write_text("{}")
+    before = sorted(os.listdir(tmp_path))
+    assert _sweep_into(ref, out) == 2
+    assert message in _error_line(capsys)
+    assert sorted(os.listdir(tmp_path)) == before  # nothing created, nothing removed
+    assert not os.path.exists("/sys/avss_sweep_test")
+    if case == "foreign":
+        assert os.listdir(out) == ["notes.txt"] and (tmp_path / "foreign" / "notes.txt").read_text() == "mine"
+    if case == "read_only":
+        os.chmod(tmp_path / "ro", 0o755)
+
+
+def test_busy_folder_refused_naming_the_holder(ref, tmp_path, capsys):
+    """One sweep per folder: a second sweep into a folder whose lock is held (here by another
+    process) exits 2 naming that process; once it is killed, the lock is free again."""
+    import socket
+
+    out = tmp_path / "out"
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from avss_jax._cli_sweep import SweepLock; "
+            "SweepLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(120)",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert _sweep_into(ref, out) == 2
+        err = _error_line(capsys)
+        assert "another sweep is writing into this folder" in err
+        assert f"pid {holder.pid} on {socket.gethostname()}" in err
+        assert sorted(os.listdir(out)) == [".avss-sweep.lock"]  # the refused sweep wrote nothing
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+    assert _sweep_into(ref, out) == 0  # the kernel dropped the killed holder's lock
+    assert (out / "sweep.csv").read_bytes() == (ref[1] / "sweep.csv").read_bytes()
+
+
+def test_folder_of_another_sweep_refused_unless_fresh(ref, tmp_path, capsys):
+    out = tmp_path / "out"
+    shutil.copytree(ref[1], out)
+    (out / "figures").mkdir(exist_ok=True)
+    (out / "figures" / "heatmap_J.png").write_bytes(b"old")
+
+    def files():  # the lock file names its last holder: not compared
+        return {p: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.name != ".avss-sweep.lock"}
+
+    before = files()
+    for extra in (["--set", "sim.travel_limit=0.25"], ["--chunk-size", "3"]):
+        assert _sweep_into(ref, out, *extra) == 2
+        err = _error_line(capsys)
+        assert "holds another sweep" in err and "use --fresh" in err, err
+        assert files() == before
+    # --fresh discards the other sweep's chunks and outputs (figures included), then runs
+    assert _sweep_into(ref, out, "--set", "sim.travel_limit=0.25", "--fresh") == 0
+    summary = json.loads((out / "summary.json").read_text())
+    hashes = {str(np.load(p)["spec_hash"]) for p in (out / "chunks").glob("chunk_*.npz")}
+    assert hashes == {summary["spec_hash"]} and len(hashes) == 1
+    assert summary["spec_hash"] != json.loads((ref[1] / "summary.json").read_text())["spec_hash"]
+    assert not (out / "figures").exists()
+    assert json.loads((out / "sweep_info.json").read_text())["chunks_computed"] == 2
+
+
+def test_rerun_cleans_what_a_kill_left(ref, tmp_path):
+    """A SIGKILL during a chunk's write or the final write leaves temporary files in the folder
+    (the lock says nobody is writing): the next run removes them, reuses the chunks and writes
+    the same table."""
+    out = tmp_path / "out"
+    shutil.copytree(ref[1], out)
+    (out / "chunks" / "chunk_00001.npz.999.tmp").write_bytes(b"partial")
+    (out / ".avss-sweep-tmp").mkdir()
+    (out / ".avss-sweep-tmp" / "sweep.csv").write_text("partial")
+    assert _sweep_into(ref, out) == 0
+    assert not (out / ".avss-sweep-tmp").exists()
+    assert not list((out / "chunks").glob("*.tmp"))
+    assert json.loads((out / "sweep_info.json").read_text())["chunks_reused"] == 2
+    assert (out / "sweep.csv").read_bytes() == (ref[1] / "sweep.csv").read_bytes()
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--num-processes", "0"], "--num-processes: must be >= 1"),
+        (["--num-processes", "2", "--process-id", "2", "--coordinator", "h:1"], "--process-id: must be <"),
+        (["--process-id", "-1", "--num-processes", "2", "--coordinator", "h:1"], "--process-id: must be >="),
+        (["--coordinator", "localhost", "--num-processes", "2", "--process-id", "0"], "expected HOST:PORT"),
+        (["--coordinator", "h:99999", "--num-processes", "2", "--process-id", "0"], "expected HOST:PORT"),
+        (["--num-processes", "2"], "--coordinator, --process-id: required with the others"),
+        # valid, but from inside a Python process that already runs JAX: only as a command
+        (["--coordinator", "localhost:1", "--num-processes", "2", "--process-id", "1"], "as a command"),
+    ],
+)
+def test_bad_process_flags_exit_2(flags, message, ref, tmp_path, capsys):
+    assert _sweep_into(ref, tmp_path / "out", *flags) == 2
+    assert message in _error_line(capsys)
+    assert not (tmp_path / "out").exists()
+
+
+def test_one_process_flag_and_help(ref, tmp_path, capsys):
+    out = tmp_path / "out"
+    shutil.copytree(ref[1], out)
+    assert _sweep_into(ref, out, "--num-processes", "1") == 0  # one process: no jax.distributed
+    assert json.loads((out / "sweep_info.json").read_text())["process_count"] == 1
+    capsys.readouterr()
+    try:
+        rc = cli.main(["sweep", "--help"])
+    except SystemExit as e:
+        rc = e.code
+    assert rc == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for s in ("--coordinator HOST:PORT", "--num-processes N", "--process-id I", "srun", "gloo"):
+        assert s in text, s
+    from avss_jax._cli_sweep import HEARTBEAT_TIMEOUT_S, INIT_TIMEOUT_S, SHUTDOWN_TIMEOUT_S
+
+    assert f"heartbeat {HEARTBEAT_TIMEOUT_S} s" in text and f"connect {INIT_TIMEOUT_S} s" in text
+    assert f"shutdown {SHUTDOWN_TIMEOUT_S} s" in text
