@@ -285,17 +285,26 @@ def write_toml(path: str, cfg: dict):
 
 
 def cmd_run(args) -> int:
+    from .ensemble import evaluate_members, perturb, spread
     from .experiment import evaluate_jit
     from .metrics import step_metrics
     from .plotting import write_run_figures
     from .report import table4_markdown
 
-    cfg = read_config(args.config, args.set)
+    sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
+    cfg = read_config(args.config, sets)
     scen = build(cfg)
+    ens = cfg["ensemble"]
+    members = perturb(scen.plant, ens["n"], ens["rel"], ens["seed"]) if ens["n"] > 0 else None
     results = {}
     for name, ctrl in scen.controllers.items():
         sol, m = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
         mm = metrics_to_json(m)
+        if members is not None:
+            mem = evaluate_members(*members, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+            mm["ensemble"] = dict(
+                spread(mem, bool(m["meets_requirements"])), rel=ens["rel"], seed=ens["seed"]
+            )
         rise, over, sse = step_metrics(
             sol.t,
             sol.y,
@@ -318,6 +327,15 @@ def cmd_run(args) -> int:
             f"peak|u|={_fmt(mm['control_peak_pct'])} %",
             flush=True,
         )
+        if members is not None:
+            e = mm["ensemble"]
+            rng = lambda k: f"{_fmt(e[k]['min']).strip()}..{_fmt(e[k]['max']).strip()}"  # noqa: E731
+            print(
+                f"[avss run] {'':>12s}  ensemble of {e['n']} (rel {e['rel']:g}): J {rng('J')}, "
+                f"rise {rng('rise_time_s')} s, overshoot {rng('overshoot_pct')} %, "
+                f"{e['n_meet']}/{e['n']} meet the requirements: {e['verdict']}",
+                flush=True,
+            )
     first = next(iter(results.values()))[0]
     with AtomicDir(args.out) as tmp:
         write_toml(os.path.join(tmp, "config.toml"), cfg)
@@ -383,6 +401,13 @@ def make_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("run", help="run a config's scenario for each of its controllers")
     add_config_args(p, "TOML config file", "results/run", "controllers.NAME.KEY for controllers")
+    p.add_argument(
+        "--ensemble",
+        type=int,
+        metavar="N",
+        help="also run each controller under N perturbations of the plant and initial state "
+        "(ensemble.rel, default 1e-9 relative) and report each metric's spread (= --set ensemble.n=N)",
+    )
     for name, module in _plugins().items():
         module.add_parser(sub)
         COMMANDS[name] = module.run

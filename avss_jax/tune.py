@@ -426,7 +426,8 @@ class Validation(eqx.Module):
 def _eval_one(ctrl, plant, road, x0, reference, sim, metrics):
     sol = simulate(plant, road, ctrl, reference, sim, x0)
     m = compute_metrics(sol, plant, reference, metrics, sim.n_steps * sim.Ts)
-    rise, over, _ = step_metrics(sol.t, sol.y, reference, sim.n_steps * sim.Ts)
+    valid = jnp.arange(sim.n_steps) < sol.k_fail  # measured up to a failure only
+    rise, over, _ = step_metrics(sol.t, sol.y, reference, sim.n_steps * sim.Ts, valid=valid)
     return dict(m, rise_time_s_steps=rise, overshoot_pct_steps=over)
 
 

@@ -52,9 +52,9 @@ def _poles(poles) -> str:
         if isinstance(p, list):
             if p[1] < 0:
                 continue  # the conjugate of the one before
-            out.append(f"{p[0]:.1f} ± {p[1]:.1f}j" if p[1] > 0.05 else f"{p[0]:.1f} (x2)")
+            out.append(f"{p[0]:.3g} ± {p[1]:.2g}j" if p[1] > 1e-3 else f"{p[0]:.3g} (x2)")
         else:
-            out.append(f"{p:.1f}")
+            out.append(f"{p:.3g}")
     return ", ".join(out)
 
 

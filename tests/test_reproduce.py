@@ -1,0 +1,77 @@
+"""Issue 11: the README's result blocks come from `python -m experiments.reproduce`, and the
+headline claims hold from perturbed starts (slow: the full 5 s runs, about 8 minutes here)."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+
+import pytest
+
+from avss_jax import cli
+from experiments import reproduce
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reproduce")
+    blocks = reproduce.run(str(out))
+    with open(out / "results.json") as f:
+        return out, blocks, json.load(f)
+
+
+@pytest.mark.slow
+def test_readme_blocks_equal_the_reproduce_command(reproduced):
+    _, blocks, _ = reproduced
+    with open(reproduce.README) as f:
+        readme = reproduce.readme_blocks(f.read())
+    assert set(readme) == set(reproduce.SECTIONS)
+    for name in reproduce.SECTIONS:
+        assert readme[name] == blocks[name], f"README block {name!r} is stale: run --update-readme"
+
+
+def _meets(m: dict) -> None:
+    after, before = m["after"], m["before"]
+    s = after["tuning"]
+    assert s["all_ok"] and s["all_meet_requirements"]
+    assert s["rise_time_s_worst"] <= 0.1 and s["overshoot_pct_worst"] <= 5.0
+    assert s["J_worst"] < before["tuning"]["J_worst"]
+    assert after["validation"]["feasible"] and after["validation"]["n_meet"] == after["validation"]["n"]
+
+
+@pytest.mark.slow
+def test_tuner_meets_the_requirements_from_three_starts_1e9_apart(reproduced, tmp_path):
+    """`avss tune configs/tune_fbl.toml` from the paper's poles (39) and from two starts moved by
+    1e-9 relative (another machine's rounding): each ends meeting the requirements on the exact
+    plant, with J below the start's."""
+    out, _, results = reproduced
+    _meets(results["tune_nominal"])
+    with open(reproduce.CONFIGS + "/tune_fbl.toml", "rb") as f:
+        poles = next(c["poles"] for c in tomllib.load(f)["controllers"] if c["name"] == "fbl")
+    for k, rel in enumerate((1e-9, -1e-9)):
+        moved = [[re * (1 + rel), im * (1 + rel)] for re, im in poles]
+        d = tmp_path / f"start{k}"
+        args = ["tune", reproduce.CONFIGS + "/tune_fbl.toml", "--out", str(d), "--quiet"]
+        assert cli.main(args + ["--set", f"controllers.fbl.poles={json.dumps(moved)}"]) == 0
+        _meets(json.loads((d / "metrics.json").read_text()))
+
+
+@pytest.mark.slow
+def test_paper_run_tuned_fbl_meets_in_every_ensemble_member(reproduced):
+    _, _, results = reproduced
+    m = results["paper"]
+    tuned = m["fbl_tuned"]
+    assert tuned["meets_requirements"] and tuned["ensemble"]["n"] == 8
+    assert tuned["ensemble"]["verdict"] == "met", tuned["ensemble"]
+    assert tuned["J"] < m["pid"]["J"] and tuned["ensemble"]["J"]["max"] < m["pid"]["ensemble"]["J"]["min"]
+    for name, mm in m.items():  # every column reports its spread
+        assert mm["ensemble"]["n"] == 8 and mm["ensemble"]["verdict"] in ("met", "fragile", "not met")
+
+
+@pytest.mark.slow
+def test_accuracy_block_bounds_the_documented_error(reproduced):
+    _, _, results = reproduced
+    acc = results["accuracy"]
+    assert set(acc) == {"pid.n_sub1", "pid.n_sub2", "fbl_fast.n_sub1", "fbl_fast.n_sub2"}
+    assert all(0 < v < 5e-5 for v in acc.values())
+    assert acc["pid.n_sub2"] < acc["pid.n_sub1"] and acc["fbl_fast.n_sub2"] < acc["fbl_fast.n_sub1"]
