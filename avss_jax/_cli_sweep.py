@@ -33,17 +33,25 @@ path, an existing file, a path under a file, an unwritable location and a non-em
 `--coordinator HOST:PORT --num-processes N --process-id I`, or with none of them under a
 launcher JAX detects (SLURM `srun`, Open MPI `mpirun`), the processes join one JAX runtime:
 `jax.devices()` spans all of them and each chunk is split over every device (process `I`
-computes its own rows). Process 0 alone reads and writes `DIR` (the others never touch it) and
-decides which chunks are still to do; the others print which shard they ran. On CPU the
-cross-process gathers use gloo (`jax_cpu_collectives_implementation = "gloo"`, set here unless
-`JAX_CPU_COLLECTIVES_IMPLEMENTATION` names another). Timeouts passed to
-`jax.distributed.initialize`: `INIT_TIMEOUT_S` for every process to connect,
+computes its own rows). `jax.distributed.initialize` must run before any JAX backend exists and
+`import avss_jax` starts one, so the command re-executes itself first (`os.execve`, same pid)
+into a small bootstrap that initialises, then runs the same command line. Process 0 alone reads
+and writes `DIR` (the others never touch it) and decides which chunks are still to do; the
+others print which shard they ran. On CPU the cross-process gathers use gloo
+(`jax_cpu_collectives_implementation = "gloo"`, set unless `JAX_CPU_COLLECTIVES_IMPLEMENTATION`
+names another).
+
+Timeouts passed to `jax.distributed.initialize`: `INIT_TIMEOUT_S` for every process to connect,
 `HEARTBEAT_TIMEOUT_S` after which a silent process is declared dead, `SHUTDOWN_TIMEOUT_S` for
-the final barrier. When a process dies, the others fail at their next gather (the peer's
-sockets close) and exit 1 with one line naming the chunk; a process that hangs without dying is
-declared dead by the coordinator after `HEARTBEAT_TIMEOUT_S` and JAX then terminates the others
-itself (its own message, exit code 134). Re-running the same command resumes from the stored
-chunks.
+the barrier after the last chunk. When a process dies (killed, crashed), its sockets close and
+the others fail at their next gather: each exits 1 with one line (`avss: error: process I/N:
+lost the other processes (...)`), within 0.1 s of the kill in the tests. A process that hangs
+without dying (stopped, a frozen host, a cut network) is declared dead by the coordinator after
+`HEARTBEAT_TIMEOUT_S`, and JAX then terminates the others itself, with its own multi-line
+message and exit code 134 (measured: 25 s after a SIGSTOP); a process that never connects ends
+the others the same way after `INIT_TIMEOUT_S`. (jax 0.10.2 exposes no hook to replace that
+message: the client's `missed_heartbeat_callback` fails with `std::bad_cast`.) Re-running the
+same command resumes from the stored chunks.
 """
 
 from __future__ import annotations

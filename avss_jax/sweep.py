@@ -60,12 +60,16 @@ sharded over a 1-D `jax.sharding.Mesh` of `jax.devices()` with `NamedSharding(me
 (the compiled chunk is padded up to a multiple of the device count). A failing scenario is a
 status value in its row (`avss_jax.simulate.Status`); it never aborts the chunk.
 
-**Multi-host.** Call `jax.distributed.initialize()` (coordinator address, process count and id
-from the flags or the cluster environment) before `plan_sweep`; `jax.devices()` is then the
-global device list, the mesh spans every host, inputs are built with
+**Several processes / hosts.** `avss sweep --coordinator HOST:PORT --num-processes N
+--process-id I` (or no flags under SLURM's `srun` / Open MPI's `mpirun`) runs this same code in
+N processes joined by `jax.distributed` (see `avss_jax._cli_sweep`): `jax.devices()` is then the
+global device list, the mesh spans every process, inputs are built with
 `jax.make_array_from_callback` (each process supplies its own shards of the same deterministic
-scenario table) and results are gathered with `multihost_utils.process_allgather`. The code is
-the same; only process 0 should write files (`jax.process_index() == 0`).
+scenario table) and results are gathered with `multihost_utils.process_allgather` (gloo on CPU).
+Only process 0 writes files. From Python, call `jax.distributed.initialize()` *before*
+`import avss_jax`: the import creates arrays (Module defaults), which starts a JAX backend, and
+`initialize` must come before any backend. Tested with 2 processes on one machine
+(`tests/test_sweep_processes.py`); not on several hosts or on GPUs.
 """
 
 from __future__ import annotations

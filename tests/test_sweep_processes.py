@@ -117,10 +117,11 @@ def read_csv(path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def worst_difference(rows_a, rows_b) -> float:
-    """The largest relative difference of any float cell; every other cell must be equal."""
+def worst_difference(rows_a, rows_b) -> dict[str, float]:
+    """Per float column, the largest relative difference (0.0: bit-identical); every other
+    cell must be equal."""
     assert len(rows_a) == len(rows_b) and list(rows_a[0]) == list(rows_b[0])
-    worst = 0.0
+    worst = {}
     for a, b in zip(rows_a, rows_b):
         for k in a:
             try:
@@ -130,8 +131,10 @@ def worst_difference(rows_a, rows_b) -> float:
                 continue
             if k in ("scenario", "k_fail") or a[k] in ("true", "false"):
                 assert a[k] == b[k], k
-            elif not (x == y or (math.isnan(x) and math.isnan(y))):
-                worst = max(worst, abs(x - y) / max(abs(x), abs(y)))
+            elif x == y or (math.isnan(x) and math.isnan(y)):
+                worst.setdefault(k, 0.0)
+            else:
+                worst[k] = max(worst.get(k, 0.0), abs(x - y) / max(abs(x), abs(y)))
     return worst
 
 
@@ -187,8 +190,9 @@ def test_two_processes_equal_one_process(one, two):
     rows1, rows2 = read_csv(one / "sweep.csv"), read_csv(out / "sweep.csv")
     assert len(rows2) == 32 and {r["status"] for r in rows2} == {"ok", "travel_limit"}
     worst = worst_difference(rows1, rows2)
-    print(f"2 processes vs 1: worst relative difference {worst:.3g}; wall {wall:.1f} s")
-    assert worst <= ROW_RTOL
+    differ = {k: f"{v:.2g}" for k, v in worst.items() if v}
+    print(f"2 processes vs 1 (wall {wall:.1f} s): J {worst['J']:.3g}, columns that differ: {differ}")
+    assert max(worst.values()) <= ROW_RTOL
 
 
 def test_killed_process_ends_the_other_then_resume(cfg, two, tmp_path):
