@@ -1,6 +1,7 @@
 """Multi-process sweeps for real (issue 16): two `avss sweep` processes on localhost, one CPU
 device each, joined by `jax.distributed` (gloo gathers), against the single-process table; then
-one process killed mid-sweep, the other's exit, and the resume.
+one process killed mid-sweep, the other's exit, and the resume; and process 0's refusal of its
+`--out` ending every process.
 
 Kept small for a 2-core CI machine: a PID-only sweep (the FBL's program takes ~3x longer to
 trace and compile, in each process), a 0.3 s horizon, 32 scenarios in 16 chunks of 2 (one row per
@@ -240,3 +241,17 @@ def test_killed_process_ends_the_other_then_resume(cfg, two, tmp_path):
     assert pq.read_table(out / "sweep.parquet").equals(pq.read_table(ref / "sweep.parquet"))
     info = json.loads((out / "sweep_info.json").read_text())
     assert (info["chunks_reused"], info["chunks_computed"]) == (n2, N_CHUNKS - n2)
+
+
+def test_refusal_of_process_0_ends_every_process(cfg, tmp_path):
+    """Process 0 alone checks --out (here a folder that avss sweep did not write); it shares
+    the refusal before any chunk, and every process exits 2 with one line."""
+    (tmp_path / "p0" / "out").mkdir(parents=True)
+    (tmp_path / "p0" / "out" / "notes.txt").write_text("mine")
+    rcs = finish(start(cfg, tmp_path, "flags"))
+    errs = [(tmp_path / f"p{i}.err").read_text() for i in range(2)]
+    assert rcs == [2, 2], errs
+    for i, message in enumerate(("a non-empty folder that avss sweep did not write", "process 0 refused")):
+        lines = [ln for ln in errs[i].splitlines() if ln.startswith("avss:")]
+        assert len(lines) == 1 and message in lines[0] and "Traceback" not in errs[i], errs[i]
+    assert os.listdir(tmp_path / "p0" / "out") == ["notes.txt"] and os.listdir(tmp_path / "p1") == []
