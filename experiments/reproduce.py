@@ -224,18 +224,19 @@ def run(out: str, only=SECTIONS) -> dict[str, str]:
 
 def readme_blocks(text: str) -> dict[str, str]:
     """The README's generated blocks, `{name: markdown}`."""
-    pat = re.compile(r"<!-- reproduce:(\w+) -->\n(.*?)\n<!-- /reproduce:\1 -->", re.S)
-    return {m.group(1): m.group(2) for m in pat.finditer(text)}
+    pat = re.compile(r"<!-- reproduce:(\w+) -->\n(?:(.*?)\n)?<!-- /reproduce:\1 -->", re.S)
+    return {m.group(1): m.group(2) or "" for m in pat.finditer(text)}
 
 
 def update_readme(blocks: dict[str, str], path: str = README) -> None:
     with open(path) as f:
         text = f.read()
     for name, body in blocks.items():
-        pat = re.compile(rf"(<!-- reproduce:{name} -->\n).*?(\n<!-- /reproduce:{name} -->)", re.S)
+        start, end = f"<!-- reproduce:{name} -->", f"<!-- /reproduce:{name} -->"
+        pat = re.compile(rf"{start}\n(?:.*?\n)?{end}", re.S)
         if not pat.search(text):
-            raise SystemExit(f"reproduce: README.md has no block <!-- reproduce:{name} -->")
-        text = pat.sub(lambda m: m.group(1) + body + m.group(2), text)
+            raise SystemExit(f"reproduce: README.md has no block {start}")
+        text = pat.sub(lambda m: f"{start}\n{body}\n{end}", text)
     with open(path, "w") as f:
         f.write(text)
 

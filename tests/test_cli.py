@@ -125,7 +125,7 @@ def _recompute_J(d, name, y_max, u_max):
 def test_paper_config_smoke(tmp_path):
     """configs/paper.toml on a shortened horizon (CI smoke)."""
     out = tmp_path / "paper"
-    code = cli.main(["run", PAPER, "--out", str(out), "--set", "sim.t_final=1.2"])
+    code = cli.main(["run", PAPER, "--out", str(out), "--set", "sim.t_final=1.2", "--ensemble", "0"])
     assert code == 0
     m = json.loads((out / "metrics.json").read_text())
     assert {"pid", "pid_zn", "fbl_paper", "fbl_fast"} <= set(m)
@@ -151,7 +151,7 @@ def test_paper_config_smoke(tmp_path):
 @pytest.mark.slow
 def test_paper_config_full(tmp_path):
     out = tmp_path / "paper"
-    assert cli.main(["run", PAPER, "--out", str(out)]) == 0
+    assert cli.main(["run", PAPER, "--out", str(out), "--ensemble", "0"]) == 0  # ensemble: test_reproduce
     m = json.loads((out / "metrics.json").read_text())
     d = np.load(out / "trajectories.npz")
     for name in m:
