@@ -558,6 +558,8 @@ def run(args) -> int:
         terminated = getattr(cli, "Terminated", None)  # SIGTERM/SIGHUP, where cli.main has it
         if terminated is not None and isinstance(e, terminated) and e.args:
             _abort(128 + int(e.args[0]), f"avss: terminated (signal {e.args[0]})")
+        if isinstance(e, OSError):  # e.g. a full disk while writing: one line, as `cli.main`
+            _abort(1, f"avss: error: process {me}/{n_proc}: {e}")
         traceback.print_exc()  # a bug: its traceback, then end now
         _abort(1, f"avss: error: process {me}/{n_proc}: {type(e).__name__}: {_first_line(e)}")
 
