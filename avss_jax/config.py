@@ -15,7 +15,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from .controllers import AbstractController, OpenLoop
+from .controllers import AbstractController, OpenLoop, Passive
 from .controllers.fbl import FBL, PAPER_POLES, poles_to_arrays
 from .controllers.pid import PID
 from .metrics import MetricSettings
@@ -79,6 +79,7 @@ ROAD_SCHEMAS = {
 
 CONTROLLER_SCHEMAS = {
     "none": {},
+    "passive": {},  # issue 17: the actuator bypassed, Table 1 spring and damper only
     "pid": {
         "Kp": (float, 3.0),
         "Ti": (float, 0.0133),
@@ -427,6 +428,8 @@ def build_controller(c: dict, model: PlantParams, u_max: float, Ts: float) -> Ab
         return PLUGIN_CONTROLLERS[kind].from_config(c, model, umax, Ts)
     if kind == "none":
         return OpenLoop()
+    if kind == "passive":
+        return Passive()
     if kind == "pid":
         args = {k: c[k] for k in ("Kp", "Ti", "Td", "alpha", "direction", "saturate")}
         return PID(**args, u_max=umax)

@@ -19,6 +19,12 @@ Beyond Table 1 there are explicit fields for what the paper leaves implicit (MOD
   means the exact terms as printed; see `avss_jax.plant` for the smooth forms. Defaults are zero
   (exact); `PlantParams.smoothed()` gives the documented smooth defaults used for Lie derivatives
   and gradients.
+- `bypass` — the passive baseline (issue 17): 0 (default) puts the actuator in the load path, as
+  in eqs (1)-(4); 1 opens a bypass between the two chambers, so no pressure difference builds
+  (`dx5/dt` of eq (3) is multiplied by `1 - bypass`, and `x5` stays at its initial value, 0) and
+  the strut carries only the Table 1 spring and damper of eqs (1)-(2). That is the suspension the
+  car would have without the active hydraulics. Traced, in [0, 1]; `avss_jax.controllers.Passive`
+  runs the plant with it open.
 """
 
 from __future__ import annotations
@@ -72,10 +78,12 @@ class PlantParams(eqx.Module):
     eps_v: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
     eps_x6: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
     eps_p: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
+    bypass: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
 
     def __check_init__(self):
         check_positive(self, POSITIVE_FIELDS)
         check_nonnegative(self, NONNEGATIVE_FIELDS)
+        _check(self, ("bypass",), lambda v: v <= 1, "must be in [0, 1]")
 
     def smoothed(
         self,
@@ -102,6 +110,7 @@ NONNEGATIVE_FIELDS = (
     "eps_v",
     "eps_x6",
     "eps_p",
+    "bypass",
 )
 
 

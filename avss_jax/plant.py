@@ -89,7 +89,8 @@ def _drift_terms(x, p: PlantParams):
         x4,
         (susp + act) / p.ms,
         (-susp - act - p.kt * x2) / p.mu,
-        p.gamma * phi * x6 - p.beta * x5 - p.alpha * p.A * (x3 - x4),
+        # `bypass` (issue 17, `PlantParams`): an open bypass lets no pressure difference build.
+        (1.0 - p.bypass) * (p.gamma * phi * x6 - p.beta * x5 - p.alpha * p.A * (x3 - x4)),
         -x6 / p.tau,
     ]
 

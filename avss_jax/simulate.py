@@ -226,6 +226,7 @@ def simulate(
 
 def loop_body(plant, road, controller, reference, sim):
     """The scan body of one sample `k` (shared with the checkpointed loop of `avss_jax.tune`)."""
+    plant = controller.acting_on(plant)  # the passive baseline's bypass (issue 17)
 
     def body(carry, kr):
         k, r = kr

@@ -52,6 +52,11 @@ class AbstractController(eqx.Module):
         """Counts of guard and saturation activity in a final state (name -> count)."""
         return {}
 
+    def acting_on(self, plant: PlantParams) -> PlantParams:
+        """The plant this controller runs: `plant` itself, unless the controller changes the
+        hardware (`Passive` opens the actuator's bypass, issue 17). The simulator applies it."""
+        return plant
+
 
 class OpenLoop(AbstractController):
     """The passive plant, `u = 0` (config kind `none`)."""
