@@ -19,6 +19,14 @@ Conventions (stated once, used everywhere):
   freezes the state. Every metric covers only the samples `k < k_fail`: J is their mean (and
   `J_partial` is true), a step that starts at or after `t_{k_fail}` reports NaN (`null` in
   `metrics.json`), and a step in progress is measured on its window up to the failure.
+- **Comfort and road holding** (issue 17), over the same valid samples: `body_acc_wk_rms`, the
+  ISO 2631-1 weighted RMS body acceleration `a_w` (Wk, `avss_jax.comfort`; m/s^2);
+  `tyre_load_rms_ratio` and `tyre_load_ratio_peak`, the RMS and peak dynamic tyre load
+  `|kt (x2 - w)|` over the static load `(ms + mu) g`; `time_off_ground_s`, the time with the tyre
+  force past the static load in tension (`kt (x2 - w) > (ms + mu) g`: the linear tyre would pull
+  on the road, so the wheel has lifted off); `travel_rms`; `travel_limit_use`, `travel_max` over
+  the stroke `metrics.y_max` (eq (17)'s `y_max`, 10 cm, also the default `sim.travel_limit`).
+  `ratios_to_passive` divides each by the passive baseline's (`avss_jax.controllers.Passive`).
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .comfort import weighted_rms
 from .params import PlantParams, _f
 from .plant import outputs
 from .reference import StepSequence
@@ -108,7 +117,9 @@ def compute_metrics(
     Keys: `J`, `J_partial` (true for a failed run: J covers only the samples before `k_fail`),
     `rise_time_s`, `overshoot_pct`, `steady_state_error_pct` (worst step), `control_peak_pct`
     (peak |u| as % of u_max), `control_rms`, `body_acc_rms`, `body_acc_peak`, `travel_max`,
-    `tyre_deflection_rms`, `tyre_load_ratio_peak`, `meets_rise`, `meets_overshoot`,
+    `tyre_deflection_rms`, `tyre_load_ratio_peak`, the comfort and road-holding metrics of the
+    module docstring (`body_acc_wk_rms`, `tyre_load_rms_ratio`, `time_off_ground_s`,
+    `travel_rms`, `travel_limit_use`), `meets_rise`, `meets_overshoot`,
     `meets_requirements`, `status`, `k_fail`, and the controller counters. Every metric covers
     only the samples before `k_fail` (module docstring).
     """
@@ -133,6 +144,12 @@ def compute_metrics(
         "travel_max": _masked_max(jnp.abs(sol.y), valid),
         "tyre_deflection_rms": jnp.sqrt(_masked_mean(out["tyre_deflection"] ** 2, valid)),
         "tyre_load_ratio_peak": _masked_max(out["tyre_load_ratio"], valid),
+        "body_acc_wk_rms": weighted_rms(out["body_acc"], t_final / sol.t.shape[0], valid),
+        "tyre_load_rms_ratio": jnp.sqrt(_masked_mean(out["tyre_load_ratio"] ** 2, valid)),
+        "time_off_ground_s": (t_final / sol.t.shape[0])
+        * jnp.sum(valid & (out["tyre_load"] < -(plant.ms + plant.mu) * 9.81)),
+        "travel_rms": jnp.sqrt(_masked_mean(sol.y**2, valid)),
+        "travel_limit_use": _masked_max(jnp.abs(sol.y), valid) / settings.y_max,
         "meets_rise": meets_rise & ok,
         "meets_overshoot": meets_over & ok,
         "meets_requirements": meets_rise & meets_over & ok,
@@ -142,3 +159,26 @@ def compute_metrics(
     for k in ("n_g_floor", "n_saturated"):
         m[k] = jnp.asarray(sol.counters.get(k, 0))
     return m
+
+
+# The comfort and road-holding metrics that `ratios_to_passive` reports (issue 17).
+RATIO_KEYS = (
+    "body_acc_wk_rms",
+    "body_acc_rms",
+    "tyre_load_rms_ratio",
+    "tyre_load_ratio_peak",
+    "travel_rms",
+    "travel_max",
+)
+
+
+def ratios_to_passive(metrics: dict, passive: dict, keys=RATIO_KEYS) -> dict:
+    """Each of `keys` of `metrics` divided by the passive baseline's (`passive`), elementwise (so
+    it works on sweep columns too). Below 1 is better than passive. A zero or missing passive
+    value gives NaN."""
+    out = {}
+    for k in keys:
+        if k in metrics and k in passive:
+            num, den = jnp.asarray(metrics[k], float), jnp.asarray(passive[k], float)
+            out[k] = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), jnp.nan)
+    return out
