@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+from functools import partial
 from typing import Any
 
 import jax
@@ -17,6 +18,7 @@ import numpy as np
 
 from .controllers import AbstractController, OpenLoop, Passive
 from .controllers.fbl import FBL, PAPER_POLES, poles_to_arrays
+from .controllers.fbl_sky import SkyFBL
 from .controllers.pid import PID
 from .metrics import MetricSettings
 from .params import ParameterError, PlantParams
@@ -98,6 +100,8 @@ CONTROLLER_SCHEMAS = {
         "feedforward_w": (bool, False),
     },
 }
+# issue 17: FBL of travel minus `sky` x the centre-of-mass velocity (avss_jax/controllers/fbl_sky.py)
+CONTROLLER_SCHEMAS["fbl_sky"] = {**CONTROLLER_SCHEMAS["fbl"], "sky": (float, 0.0285)}
 
 
 def _register_plugin_controllers():
@@ -107,7 +111,7 @@ def _register_plugin_controllers():
     import importlib
 
     found = {}
-    for kind in ("nnfbl",):
+    for kind in ("nnfbl", "npc", "nnfbl_continuous"):
         try:
             found[kind] = importlib.import_module(f"avss_jax.controllers.{kind}")
         except ModuleNotFoundError as e:
@@ -356,7 +360,9 @@ def _check_semantics(cfg):
                 raise ConfigError(f"{key}.direction: must be -1 or 1, got {c['direction']}")
         if c["kind"] in PLUGIN_CONTROLLERS:
             PLUGIN_CONTROLLERS[c["kind"]].check(key, c)
-        if c["kind"] == "fbl":
+        if c["kind"] == "fbl_sky" and c["sky"] < 0:
+            raise ConfigError(f"{key}.sky: must be >= 0, got {c['sky']}")
+        if c["kind"] in ("fbl", "fbl_sky"):
             _check_poles(f"{key}.poles", c["poles"])
             if c["prefilter_pole"] <= 0:
                 raise ConfigError(f"{key}.prefilter_pole: must be > 0, got {c['prefilter_pole']}")
@@ -433,9 +439,9 @@ def build_controller(c: dict, model: PlantParams, u_max: float, Ts: float) -> Ab
     if kind == "pid":
         args = {k: c[k] for k in ("Kp", "Ti", "Td", "alpha", "direction", "saturate")}
         return PID(**args, u_max=umax)
-    if kind == "fbl":
+    if kind in ("fbl", "fbl_sky"):
         re, im = poles_to_arrays(c["poles"])
-        return FBL(
+        return (FBL if kind == "fbl" else partial(SkyFBL, sky=c.get("sky", 0.0)))(
             model=model,
             poles_re=re,
             poles_im=im,

@@ -1,0 +1,103 @@
+"""FBL of travel with a skyhook term on the car's vertical momentum (issue 17).
+
+Exact FBL of the travel `y` (eqs (19)-(42)) leaves zero dynamics that are the whole car bouncing on
+its tyre, `(ms + mu) x1'' = -kt (x1 + y)`, undamped (README). This controller linearises the
+output
+
+    h(x) = y - sky * v_cm,    v_cm = (ms x3 + mu x4) / (ms + mu),
+
+the travel minus `sky` (s) times the velocity of the centre of mass. The momentum `ms x3 + mu x4`
+has `d/dt (ms x3 + mu x4) = -kt (x2 - w)`: the actuator force cancels in it, so it reaches the
+input only at the 5th derivative and `h` keeps relative degree 4 with the same `Lg Lf^3 h` as the
+travel (eq (23)): the same four poles, prefilter and guards as `FBL`. With `h` held at `r`, the
+zero dynamics become `(ms + mu) x1'' + kt sky ms/(ms + mu) x1' + kt x1 = kt (w - r)` (linearised):
+a damped bounce with `zeta = kt sky ms / (2 (ms + mu) sqrt(kt (ms + mu)))`, 0.3 at `sky` =
+0.0285 s (Table 1). The price: the travel follows `r + sky v_cm` instead of `r`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ..params import PlantParams, _f, check_nonnegative
+from ..plant import drift, input_vector, travel
+from ..reference import Prefilter, char_poly
+from ._base import AbstractController
+
+
+def sky_output(x: Float[Array, " 6"], model: PlantParams, sky) -> Float[Array, ""]:
+    """`h(x) = y - sky (ms x3 + mu x4) / (ms + mu)` (module docstring)."""
+    return travel(x) - sky * (model.ms * x[2] + model.mu * x[3]) / (model.ms + model.mu)
+
+
+def sky_lie_derivatives(x, model: PlantParams, sky, w=0.0):
+    """`[h, Lf h, ..., Lf^4 h]` and `Lg Lf^3 h` of `sky_output`, by nested `jvp` (as
+    `fbl.lie_derivatives`, eqs (20)-(23))."""
+    bump = jnp.zeros(6).at[3].set(model.kt * w / model.mu)
+
+    def f(z):
+        return drift(z, model) + bump
+
+    def lie(k):
+        if k == 0:
+            return lambda z: sky_output(z, model, sky)
+        prev = lie(k - 1)
+        return lambda z: jax.jvp(prev, (z,), (f(z),))[1]
+
+    L = jnp.stack([lie(k)(x) for k in range(5)])
+    return L, jax.jvp(lie(3), (x,), (input_vector(model),))[1]
+
+
+class SkyFBL(AbstractController):
+    """Exact FBL of `h = y - sky v_cm` (config kind `fbl_sky`; module docstring). Fields, guards
+    and `soft` as `FBL` (eqs (38), (41); MODEL-NOTES 5), plus `sky` (s, >= 0; 0 is `FBL`)."""
+
+    model: PlantParams
+    poles_re: Float[Array, " 4"]
+    poles_im: Float[Array, " 4"]
+    prefilter: Prefilter = Prefilter()
+    g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
+    u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
+    sky: Float[Array, ""] = eqx.field(converter=_f, default=0.0285)
+    saturate: bool = eqx.field(static=True, default=True)
+    feedforward_w: bool = eqx.field(static=True, default=False)
+    soft: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        check_nonnegative(self, ("g_floor", "sky"))
+
+    def init(self, plant, Ts):
+        A, B, Ad, Bd = self.prefilter.matrices(Ts)
+        _, g0 = sky_lie_derivatives(jnp.zeros(6), self.model, self.sky)
+        z = jnp.zeros(())
+        return {"z": jnp.zeros(4), "Ad": Ad, "Bd": Bd, "A": A, "B": B, "g0": g0, "n_floor": z, "n_sat": z}
+
+    def step(self, state, t, measurement, reference):
+        rd = self.prefilter.derivatives(state["z"], reference, state["A"], state["B"])
+        z_next = state["Ad"] @ state["z"] + state["Bd"] * reference
+        w = measurement.w if self.feedforward_w else 0.0
+        L, g = sky_lie_derivatives(measurement.x, self.model, self.sky, w)
+        a = char_poly(self.poles_re + 1j * self.poles_im)
+        e = L[:4] - rd[:4]
+        nu = rd[4] - a[0] * e[3] - a[1] * e[2] - a[2] * e[1] - a[3] * e[0]
+        floor = self.g_floor * jnp.abs(state["g0"])
+        floored = jnp.abs(g) < floor
+        sign = jnp.where(g >= 0, 1.0, -1.0)
+        g_used = sign * jnp.sqrt(g * g + floor * floor) if self.soft else jnp.where(floored, sign * floor, g)
+        safe = jnp.where(g_used == 0, 1.0, g_used)
+        u_raw = jnp.where(g_used == 0, jnp.nan, (nu - L[4]) / safe)
+        sat = jnp.abs(u_raw) > self.u_max
+        if self.saturate and self.soft:
+            u = self.u_max * jnp.tanh(u_raw / self.u_max)
+        elif self.saturate:
+            u = jnp.clip(u_raw, -self.u_max, self.u_max)
+        else:
+            sat, u = jnp.array(False), u_raw
+        new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
+        return u, new
+
+    def counters(self, state):
+        return {"n_g_floor": state["n_floor"], "n_saturated": state["n_sat"]}
