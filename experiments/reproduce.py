@@ -7,6 +7,12 @@ Each section runs the project's own commands on the current code and renders a M
 `<!-- reproduce:NAME -->` and `<!-- /reproduce:NAME -->`, and `tests/test_reproduce.py` re-runs
 the sections and checks that the README's blocks equal what they render. Sections:
 
+- `model`: MODEL-NOTES 1: the eigenvalues of the linearised plant with the actuator sign as
+  printed and as used, and the open-loop (u = 0, valve closed) response to the eq (5) bump
+  (`avss run configs/open_loop.toml`).
+- `zn`: the Ziegler-Nichols relay experiment (`python -m experiments.zn_tune configs/paper.toml`).
+- `identify`: `avss identify configs/identify.toml` and `configs/identify_rich.toml`, the NNIOL
+  validation fits.
 - `tune`: `avss tune configs/tune_fbl.toml` and `configs/tune_fbl_robust.toml`, from the paper's
   poles (39): before/after on the exact plant, the validation ensemble, held-out worst-case J.
 - `paper`: `avss run configs/paper.toml` (its `[ensemble]` of 8 members) with `fbl_tuned` set to
@@ -35,7 +41,7 @@ import numpy as np
 
 from avss_jax import cli
 
-SECTIONS = ("tune", "paper", "accuracy")
+SECTIONS = ("model", "zn", "identify", "tune", "paper", "accuracy")
 README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
 CONFIGS = os.path.join(os.path.dirname(README), "configs")
 
@@ -65,6 +71,91 @@ def _main(argv: list[str]) -> None:
 
 
 # -- sections ---------------------------------------------------------------------------------
+
+
+def section_model(out: str, results: dict) -> str:
+    import jax
+    import jax.numpy as jnp
+
+    from avss_jax.params import PlantParams
+    from avss_jax.plant import drift, linearise
+
+    p = PlantParams(bs_nl=0.0, bs_sym=0.0)  # the linear spring and damper (plant.linearise)
+
+    def printed(x, p):  # eqs (1)-(3) as printed: -A x5 on the body, +A x5 on the wheel
+        act = p.A * x[4]
+        return drift(x, p).at[2].add(-2 * act / p.ms).at[3].add(2 * act / p.mu)
+
+    ev_printed = np.linalg.eigvals(np.asarray(jax.jacfwd(printed)(jnp.zeros(6), p)))
+    ev = np.linalg.eigvals(np.asarray(linearise(p)))
+    _main(["run", os.path.join(CONFIGS, "open_loop.toml"), "--out", os.path.join(out, "run_open_loop")])
+    d = np.load(os.path.join(out, "run_open_loop", "trajectories.npz"))
+    name = next(k[:-2] for k in d.files if k.endswith(".y"))
+    y = np.abs(d[f"{name}.y"])
+    k = int(np.argmax(y))
+    results["model"] = {
+        "printed_max_real": float(ev_printed.real.max()),
+        "eigenvalues": [[float(e.real), float(e.imag)] for e in ev],
+        "passive_peak_m": float(y[k]),
+        "passive_peak_t": float(d["t"][k]),
+    }
+
+    def fmt(e):
+        if abs(e.imag) < 1e-9:
+            return f"{e.real:.3g}"
+        return f"{e.real:.3g} {'+' if e.imag > 0 else '-'} {abs(e.imag):.4g}j"
+
+    shown = sorted((e for e in ev if e.imag >= 0), key=lambda e: -abs(e))
+    return "\n".join(
+        [
+            "| | value |",
+            "|---|---|",
+            f"| largest real part, sign as printed | +{ev_printed.real.max():.0f} rad/s (unstable) |",
+            f"| eigenvalues, consistent sign (rad/s; pairs ±) | {', '.join(fmt(e) for e in shown)} |",
+            f"| open loop (u = 0, valve closed) under the eq (5) bump: peak travel | {1e3 * y[k]:.3g} mm at t = {d['t'][k]:.3f} s |",
+        ]
+    )
+
+
+def section_zn(out: str, results: dict) -> str:
+    from avss_jax.config import build
+    from avss_jax.ziegler_nichols import relay_experiment, zn_gains
+
+    scen = build(cli.read_config(os.path.join(CONFIGS, "paper.toml"), ["ensemble.n=0"]))
+    Ku, Pu = relay_experiment(scen.plant, d=1e-4, Ts=scen.sim.Ts)
+    g = zn_gains(Ku, Pu)
+    results["zn"] = {"Ku": Ku, "Pu": Pu, **g}
+    return (
+        f"A relay experiment gives Ku = {Ku:.4g} and Pu = {Pu:.3g} s, and the classic quarter-decay "
+        f"rule gives Kp = {g['Kp']:.3g}, Ti = {g['Ti']:.3g} s, Td = {g['Td']:.2g} s (`pid_zn` in the "
+        "paper config)."
+    )
+
+
+def section_identify(out: str, results: dict) -> str:
+    rows = []
+    for label, cfg in (("Table 3 as printed", "identify.toml"), ("rich", "identify_rich.toml")):
+        d = os.path.join(out, "identify_" + cfg.split(".")[0])
+        _main(["identify", os.path.join(CONFIGS, cfg), "--out", d])
+        with open(os.path.join(d, "identification.json")) as f:
+            m = json.load(f)
+        results[f"identify_{cfg.split('.')[0]}"] = m
+        s, v = m["structure"], m["validation"]
+        rows.append(
+            f"| {label} (`configs/{cfg}`, {1e3 * m['Ts_model']:.3g} ms, lags {s['n_af']}/{s['n_bf']}/"
+            f"{s['n_ag']}/{s['n_bg']}, {s['hidden_f']}/{s['hidden_g']} units) "
+            f"| {100 * v['fit_one_step']:.4g} % | {100 * v['fit_increment']:.3g} % "
+            f"| {100 * v['fit_free_run']:.2g} % | {100 * v['frac_outside_ee']:.0f} % / "
+            f"{100 * v['frac_outside_ue']:.0f} % |"
+        )
+    return "\n".join(
+        [
+            "| model | one-step y | one-step increment | free run "
+            "| residual lags outside the 95 % band (auto / cross) |",
+            "|---|---|---|---|---|",
+            *rows,
+        ]
+    )
 
 
 def section_tune(out: str, results: dict) -> str:
@@ -202,7 +293,14 @@ def section_accuracy(out: str, results: dict) -> str:
     return "\n".join(lines)
 
 
-RUNNERS = {"tune": section_tune, "paper": section_paper, "accuracy": section_accuracy}
+RUNNERS = {
+    "model": section_model,
+    "zn": section_zn,
+    "identify": section_identify,
+    "tune": section_tune,
+    "paper": section_paper,
+    "accuracy": section_accuracy,
+}
 
 
 def run(out: str, only=SECTIONS) -> dict[str, str]:

@@ -155,7 +155,10 @@ def test_paper_config_full(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     d = np.load(out / "trajectories.npz")
     for name in m:
-        assert m[name]["J"] == pytest.approx(_recompute_J(d, name, 0.1, 1e-3), rel=1e-12)
+        n = m[name]["k_fail"]  # a failed run's J covers the samples before its failure (J_partial)
+        part = {k: v[:n] for k, v in d.items() if k.startswith(f"{name}.") or k == "y_ref"}
+        assert m[name]["J_partial"] == (m[name]["status"] != "ok")
+        assert m[name]["J"] == pytest.approx(_recompute_J(part, name, 0.1, 1e-3), rel=1e-12)
     fast = m["fbl_fast"]
     assert fast["status"] == "ok"
     assert fast["J"] < m["pid"]["J"] and fast["J"] < m["pid_zn"]["J"]

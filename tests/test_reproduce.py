@@ -36,14 +36,16 @@ def _meets(m: dict) -> None:
     assert s["all_ok"] and s["all_meet_requirements"]
     assert s["rise_time_s_worst"] <= 0.1 and s["overshoot_pct_worst"] <= 5.0
     assert s["J_worst"] < before["tuning"]["J_worst"]
-    assert after["validation"]["feasible"] and after["validation"]["n_meet"] == after["validation"]["n"]
+    # every validation member (nominal + 32 perturbed by 1e-9) meets the requirements; meeting the
+    # tighter targets (0.095 s, 4 %) is what the selection aims at, not what is claimed
+    assert after["validation"]["n_meet"] == after["validation"]["n"] == 33
 
 
 @pytest.mark.slow
 def test_tuner_meets_the_requirements_from_three_starts_1e9_apart(reproduced, tmp_path):
     """`avss tune configs/tune_fbl.toml` from the paper's poles (39) and from two starts moved by
     1e-9 relative (another machine's rounding): each ends meeting the requirements on the exact
-    plant, with J below the start's."""
+    plant, with J below the start's, in every member of its validation ensemble."""
     out, _, results = reproduced
     _meets(results["tune_nominal"])
     with open(reproduce.CONFIGS + "/tune_fbl.toml", "rb") as f:
