@@ -336,6 +336,14 @@ def cmd_run(args) -> int:
                 f"{e['n_meet']}/{e['n']} meet the requirements: {e['verdict']}",
                 flush=True,
             )
+    passive = [c["name"] for c in cfg["controllers"] if c["kind"] == "passive"]
+    if passive:  # issue 17: comfort and road holding relative to the passive baseline
+        from .metrics import ratios_to_passive
+
+        base = results[passive[0]][1]
+        for name, (_, mm) in results.items():
+            ratio = ratios_to_passive({k: v for k, v in mm.items() if v is not None}, base)
+            mm["ratio_to_passive"] = {"passive": passive[0], **{k: to_jsonable(v) for k, v in ratio.items()}}
     first = next(iter(results.values()))[0]
     with AtomicDir(args.out) as tmp:
         write_toml(os.path.join(tmp, "config.toml"), cfg)
