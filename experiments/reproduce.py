@@ -23,6 +23,8 @@ the sections and checks that the README's blocks equal what they render. Section
   the exact plant with SciPy's DOP853 (rtol 1e-13), restarted at every sample and at the bump's
   kinks; the block gives the largest travel difference at `sim.n_sub` = 1 and 2 (needs SciPy,
   in the `test` extra).
+- `sweep`: `avss sweep configs/sweep_speed_height.toml` (V x a, 8 x 8): per controller, the
+  scenarios that meet the requirements and those that beat the Table 2 PID on J.
 
 Figures, tables and JSON go to `--out`: `NAME.md` per section, `results.json`, and each command's
 own output folder (`run_paper/`, `tune/`, `tune_robust/`).
@@ -41,7 +43,7 @@ import numpy as np
 
 from avss_jax import cli
 
-SECTIONS = ("model", "zn", "identify", "tune", "paper", "accuracy")
+SECTIONS = ("model", "zn", "identify", "tune", "paper", "accuracy", "sweep")
 README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
 CONFIGS = os.path.join(os.path.dirname(README), "configs")
 
@@ -112,7 +114,8 @@ def section_model(out: str, results: dict) -> str:
             "|---|---|",
             f"| largest real part, sign as printed | +{ev_printed.real.max():.0f} rad/s (unstable) |",
             f"| eigenvalues, consistent sign (rad/s; pairs ±) | {', '.join(fmt(e) for e in shown)} |",
-            f"| open loop (u = 0, valve closed) under the eq (5) bump: peak travel | {1e3 * y[k]:.3g} mm at t = {d['t'][k]:.3f} s |",
+            "| open loop (u = 0, valve closed) under the eq (5) bump: peak travel "
+            f"| {1e3 * y[k]:.3g} mm at t = {d['t'][k]:.3f} s |",
         ]
     )
 
@@ -293,6 +296,36 @@ def section_accuracy(out: str, results: dict) -> str:
     return "\n".join(lines)
 
 
+def section_sweep(out: str, results: dict) -> str:
+    import csv
+
+    d = os.path.join(out, "sweep_speed_height")
+    _main(["sweep", os.path.join(CONFIGS, "sweep_speed_height.toml"), "--out", d, "--no-figures"])
+    with open(os.path.join(d, "sweep.csv"), newline="") as f:
+        rows = list(csv.DictReader(f))
+    names = list(dict.fromkeys(r["controller"] for r in rows))
+    by = {n: {r["scenario"]: r for r in rows if r["controller"] == n} for n in names}
+    pid = by.get("pid")
+    n_scen = len(by[names[0]])
+    J = lambda r: float(r["J"]) if r["J"] not in ("", "nan") else math.inf  # noqa: E731
+    counts = {}
+    lines = [
+        "| controller | meets rise & overshoot | beats PID on J | median J |",
+        "|---|---|---|---|",
+    ]
+    for n in names:
+        rs = by[n]
+        meets = sum(r["meets_requirements"] in ("True", "true", "1") for r in rs.values())
+        beats = None if pid is None or n == "pid" else sum(J(r) < J(pid[k]) for k, r in rs.items())
+        med = float(np.median([J(r) for r in rs.values()]))
+        counts[n] = {"meets": meets, "beats_pid": beats, "median_J": med, "n": n_scen}
+        lines.append(
+            f"| {n} | {meets} of {n_scen} | {'' if beats is None else f'{beats} of {n_scen}'} | {med:.3g} |"
+        )
+    results["sweep_speed_height"] = counts
+    return "\n".join(lines)
+
+
 RUNNERS = {
     "model": section_model,
     "zn": section_zn,
@@ -300,6 +333,7 @@ RUNNERS = {
     "tune": section_tune,
     "paper": section_paper,
     "accuracy": section_accuracy,
+    "sweep": section_sweep,
 }
 
 
