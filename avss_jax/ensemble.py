@@ -18,6 +18,7 @@ relative noise is not a result).
 from __future__ import annotations
 
 import dataclasses
+import zlib
 
 import equinox as eqx
 import jax
@@ -39,8 +40,13 @@ def perturb(
     (module docstring). `rel = 0` gives `n` exact copies at rest."""
     fields = [f.name for f in dataclasses.fields(plant) if f.init]
     kp, kx = jax.random.split(jax.random.key(seed))
-    z = jax.random.uniform(kp, (len(fields), n), minval=-1.0, maxval=1.0)
-    values = {f: jnp.asarray(getattr(plant, f)) * (1.0 + rel * z[i]) for i, f in enumerate(fields)}
+
+    def z(name):  # one stream per field, keyed by its name: a new field leaves the others' draws
+        return jax.random.uniform(
+            jax.random.fold_in(kp, zlib.crc32(name.encode())), (n,), minval=-1.0, maxval=1.0
+        )
+
+    values = {f: jnp.asarray(getattr(plant, f)) * (1.0 + rel * z(f)) for f in fields}
     plants = dataclasses.replace(plant, **values)
     scale = jnp.stack([0.1, 0.1, 1.0, 1.0, plant.Ps, plant.x6_max])
     x0 = rel * scale * jax.random.uniform(kx, (n, 6), minval=-1.0, maxval=1.0)
