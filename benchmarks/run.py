@@ -20,7 +20,15 @@ import sys
 import time
 import traceback
 
-MODULES = ["bench_trajectory", "bench_batch", "bench_sweep", "bench_grad", "bench_lm", "bench_compile"]
+MODULES = [
+    "bench_numba",
+    "bench_trajectory",
+    "bench_batch",
+    "bench_sweep",
+    "bench_grad",
+    "bench_lm",
+    "bench_compile",
+]
 OWN = {"bench_trajectory", "bench_batch", "bench_compile"}
 
 

@@ -1,0 +1,230 @@
+"""The headline ratios (issue 15): avss_jax against the same loop hand-written with Numba.
+
+    python -m benchmarks.bench_numba [--quick]
+
+The peer is `benchmarks/numba_peer.py` (PID and FBL, one trajectory with `@njit`, the batch
+with `@njit(parallel=True)` and `prange`; the FBL's Lie derivatives in closed form). Both sides
+run the default loop: 5 s, Ts = 1 ms, one RK4 step per sample, the exact plant, the eq (5) bump,
+the FBL with the fast poles of `bench_trajectory`.
+
+Everything runs in one child process that sees every core: JAX with
+`--xla_force_host_platform_device_count = os.cpu_count()` host devices (the batch sharded over
+them), Numba with its default thread pool (one thread per core). Each timing is a median over
+interleaved repeats (JAX, Numba, JAX, Numba, ...), and each ratio a ratio of those medians, so
+both sides see the same load.
+
+- **one trajectory**: `avss_jax.simulate_jit` (what `avss run` uses, trajectory stored) and
+  `batch_loop.loop_metrics` (J only) against `numba_peer.pid_one` / `fbl_one`;
+- **batch 4096** (one sprung mass per trajectory, 250-330 kg; the FBL's design model follows):
+  `batch_loop.batch_metrics` (the batch path) and `vmap(simulate)` (the sweep's path) against
+  `pid_batch` / `fbl_batch`.
+
+**Equal J.** The PID loop is not chaotic at these settings: J agrees to ~1e-13 for one run and
+for every mass of the batch. The FBL loop under the bump is: in JAX alone, moving x0 by 1e-15 m
+moves J by ~5e-2 (measured here, `fbl_chaos_dJ`), so no second implementation can match it
+except bit for bit; its J is compared on the reference steps without the bump (road a = 0) and
+with a half-height bump (a = 0.05 m), where the loop is not chaotic.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from . import target
+
+_CHILD = r"""
+import dataclasses, json, statistics, sys, time
+import numpy as np
+import jax, jax.numpy as jnp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+import avss_jax as av
+from avss_jax.batch_loop import batch_axes, batch_metrics, loop_metrics
+from benchmarks import numba_peer as N
+from benchmarks.bench_trajectory import scenario
+
+quick = json.loads(sys.argv[1])
+B = 4096
+reps1 = 15 if quick else 40
+repsB = 3 if quick else 7
+plant, road, ref, sim, ctrls = scenario()
+st = av.MetricSettings()
+Ts, n = sim.Ts, sim.n_steps
+r = np.asarray(jax.vmap(ref)(jnp.arange(n) * Ts))
+P_ = N.plant_vector(plant)
+R_ = lambda rd: np.array([float(rd.a), float(rd.V), float(rd.lam), float(rd.t_start)])
+pid, fbl = ctrls["pid"], ctrls["fbl"]
+C_ = np.array([float(getattr(pid, f)) for f in ("Kp", "Ti", "Td", "alpha", "u_max", "direction")])
+A, Bv, Ad, Bd = (np.asarray(m) for m in fbl.prefilter.matrices(Ts))
+K_ = np.concatenate([np.asarray(fbl.coeffs), [float(fbl.g_floor), float(fbl.u_max)]])
+Ar = np.concatenate([A[3], [Bv[3]]])
+M_ = N.plant_vector(fbl.model)
+out = {"devices": len(jax.devices()), "numba_threads": None, "B": B}
+import numba
+out["numba_threads"] = numba.config.NUMBA_NUM_THREADS
+
+def numba_one(name, rd=road):
+    if name == "pid":
+        return N.pid_one(P_, R_(rd), C_, r, Ts, 0.1, 0.1)
+    return N.fbl_one(P_, M_, R_(rd), K_, Ar, Ad, Bd, r, Ts, 0.1, 0.1)
+
+def jax_J(c, rd=road, x0=None):
+    s = av.simulate_jit(plant, rd, c, ref, sim, x0)
+    return float(av.compute_metrics(s, plant, ref, st, n * Ts)["J"]), int(s.status)
+
+def pairs(fns, reps):
+    ts = {k: [] for k in fns}
+    for _ in range(reps):
+        for k, f in fns.items():
+            t0 = time.perf_counter(); f(); ts[k].append(time.perf_counter() - t0)
+    stat = lambda v: {"median": statistics.median(v), "min": min(v), "max": max(v), "n": len(v)}
+    return {k: stat(v) for k, v in ts.items()}
+
+lm = jax.jit(lambda c: loop_metrics(plant, road, c, ref, sim, st)["J"])
+for name, c in (("pid", pid), ("fbl", fbl)):
+    t0 = time.perf_counter(); numba_one(name); comp = time.perf_counter() - t0
+    jax.block_until_ready(av.simulate_jit(plant, road, c, ref, sim)); jax.block_until_ready(lm(c))
+    t = pairs({
+        "jax_simulate": lambda: jax.block_until_ready(av.simulate_jit(plant, road, c, ref, sim)),
+        "jax_loop_metrics": lambda: jax.block_until_ready(lm(c)),
+        "numba": lambda: numba_one(name),
+    }, reps1)
+    Jj, sj = jax_J(c)
+    Jn, sn, _ = numba_one(name)
+    d = {"time_s": t, "numba_compile_s": comp, "J_jax": Jj, "J_numba": Jn, "status": [sj, sn],
+         "dJ": abs(Jj - Jn)}
+    if name == "fbl":
+        d["fbl_chaos_dJ"] = abs(jax_J(c, x0=jnp.array([0.0, 1e-15, 0, 0, 0, 0]))[0] - Jj)
+        for a in (0.0, 0.05):
+            rd = av.Bump(a=a)
+            Jja, _ = jax_J(c, rd)
+            d[f"dJ_road_a_{a}"] = abs(Jja - numba_one(name, rd)[0])
+            d[f"J_road_a_{a}"] = Jja
+    out[f"one/{name}"] = d
+    print(name, "one", {k: v["median"] for k, v in t.items()}, file=sys.stderr, flush=True)
+
+mesh = Mesh(np.array(jax.devices()), ("b",))
+ms = jax.device_put(jnp.linspace(250.0, 330.0, B), NamedSharding(mesh, P("b")))
+ms_np = np.asarray(ms)
+for name, c in (("pid", pid), ("fbl", fbl)):
+    def new(ms):
+        p = dataclasses.replace(plant, ms=ms)
+        if name == "pid":
+            cc, ca = c, None
+        else:
+            cc, ca = dataclasses.replace(c, model=p.smoothed()), batch_axes(c, lambda q: q.model.ms)
+        pa = batch_axes(plant, lambda q: q.ms)
+        m = batch_metrics(p, road, cc, ref, sim, st, axes=(pa, None, ca), batch=B)
+        return m["J"], m["status"]
+    def old(ms):
+        def one(m1):
+            p = dataclasses.replace(plant, ms=m1)
+            cc = c if name == "pid" else dataclasses.replace(c, model=p.smoothed())
+            s = av.simulate(p, road, cc, ref, sim)
+            return jnp.mean(((s.y - s.y_ref) / 0.1) ** 2 + (s.u / p.u_max) ** 2), s.status
+        return jax.vmap(one)(ms)
+    t0 = time.perf_counter(); fn = jax.jit(new).lower(ms).compile(); comp_new = time.perf_counter() - t0
+    fo = jax.jit(old).lower(ms).compile()
+    if name == "pid":
+        nb = lambda: N.pid_batch(P_, ms_np, R_(road), C_, r, Ts, 0.1, 0.1)
+    else:
+        nb = lambda: N.fbl_batch(P_, M_, ms_np, R_(road), K_, Ar, Ad, Bd, r, Ts, 0.1, 0.1)
+    t0 = time.perf_counter(); Jn, sn = nb(); comp_nb = time.perf_counter() - t0
+    Jnew, snew = (np.asarray(a) for a in fn(ms)); Jold, sold = (np.asarray(a) for a in fo(ms))
+    t = pairs({"jax_batch_metrics": lambda: jax.block_until_ready(fn(ms)),
+               "numba_prange": nb,
+               "jax_vmap_simulate": lambda: jax.block_until_ready(fo(ms))}, repsB)
+    dJ = np.abs(Jnew - Jn)
+    out[f"batch/{name}"] = {
+        "time_s": t, "traj_per_s": {k: B / v["median"] for k, v in t.items()},
+        "compile_s": {"jax_batch_metrics": comp_new, "numba_first_call": comp_nb},
+        "shards": len(jax.jit(new)(ms)[0].sharding.device_set),
+        "dJ_max": float(dJ.max()), "n_dJ_over_1e-8": int((dJ > 1e-8).sum()),
+        "dJ_jax_paths_max": float(np.abs(Jnew - Jold).max()),
+        "n_ok": [int((snew == 0).sum()), int((sn == 0).sum()), int((sold == 0).sum())],
+    }
+    print(name, "batch", out[f"batch/{name}"]["traj_per_s"], file=sys.stderr, flush=True)
+print("JSON" + json.dumps(out))
+"""
+
+
+def child(quick: bool) -> dict:
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ)
+    flags = env.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD, json.dumps(quick)],
+        capture_output=True,
+        text=True,
+        cwd=root,
+        env=env,
+        timeout=3000,
+    )
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("JSON")]
+    if not line:
+        raise RuntimeError(proc.stderr[-3000:])
+    return json.loads(line[0][4:])
+
+
+def run(quick: bool = True) -> dict:
+    import importlib.util
+
+    if importlib.util.find_spec("numba") is None:
+        msg = 'numba is not installed: pip install -e ".[bench]"'
+        return {"rows": [("numba", "skipped", "-", msg)], "raw": {"skipped": msg}}
+    res = child(quick)
+    rows, targets = [], []
+    for name in ("pid", "fbl"):
+        one = res[f"one/{name}"]
+        t = one["time_s"]
+        nb, js, jl = (t[k]["median"] for k in ("numba", "jax_simulate", "jax_loop_metrics"))
+        rows.append(
+            (
+                f"numba/{name}",
+                "one trajectory (ms): jax simulate | loop_metrics | numba",
+                f"{js * 1e3:.2f} | {jl * 1e3:.2f} | {nb * 1e3:.2f}",
+                f"jax/numba x{js / nb:.1f} (simulate), x{jl / nb:.1f} (loop_metrics); "
+                f"|dJ| {one['dJ']:.1e}"
+                + (
+                    f"; chaos (x0 + 1e-15) {one['fbl_chaos_dJ']:.1e}; |dJ| a=0 "
+                    f"{one['dJ_road_a_0.0']:.1e}, a=0.05 {one['dJ_road_a_0.05']:.1e}"
+                    if name == "fbl"
+                    else ""
+                ),
+            )
+        )
+        b = res[f"batch/{name}"]
+        tp = b["traj_per_s"]
+        ratio = tp["jax_batch_metrics"] / tp["numba_prange"]
+        rows.append(
+            (
+                f"numba/{name}",
+                f"batch {res['B']} traj/s on {res['devices']} dev: jax batch | vmap simulate | numba",
+                f"{tp['jax_batch_metrics']:.0f} | {tp['jax_vmap_simulate']:.0f} | {tp['numba_prange']:.0f}",
+                f"jax/numba x{ratio:.2f} (x{tp['jax_vmap_simulate'] / tp['numba_prange']:.2f} "
+                f"vmap simulate); |dJ| max {b['dJ_max']:.1e} ({b['n_dJ_over_1e-8']} over 1e-8)",
+            )
+        )
+        targets.append(target(f"numba.{name}.batch4096_speedup_vs_numba_prange", ratio, 2.0))
+        targets.append(target(f"numba.{name}.one_trajectory_x_numba", js / nb, 3.0, False))
+        equal = [one["dJ"]] if name == "pid" else [one["dJ_road_a_0.0"], one["dJ_road_a_0.05"]]
+        if name == "pid":
+            equal.append(b["dJ_max"])
+        targets.append(target(f"numba.{name}.equal_J_max_abs_diff", max(equal), 1e-8, False))
+    return {"rows": rows, "targets": targets, "raw": res}
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    out = run(ap.parse_args().quick)
+    for r in out["rows"]:
+        print(*r, sep="  ")
+    for t in out["targets"]:
+        print(t)
