@@ -399,11 +399,19 @@ def jitter(plants: PlantParams, roads: Bump, n: int, t_start: float, V: float, s
 
 
 class Validation(eqx.Module):
-    """The exact-plant check that selects the tuner's result: each tuning scenario as given and
-    under `n` members of `avss_jax.ensemble.perturb` (1e-9 relative noise in the plant and initial
-    state), with hard guards and the configured travel limit: `n + 1` runs per scenario.
+    """The exact-plant check that selects the tuner's result, with hard guards and the configured
+    travel limit: the tuning scenarios as given (`nominal_*`, one batch: the same compiled
+    evaluation as the reported "after" metrics), and each of them again as given and under `n`
+    members of `avss_jax.ensemble.perturb` (1e-9 relative noise in the plant and initial state),
+    `n + 1` runs per scenario in a second batch.
+
+    Both batches count: in these chaotic loops the "same" nominal run compiled for another batch
+    size is another draw (measured: overshoot 7.4 % in a batch of one where the nominal member of
+    the 33-member batch had 2.5 %).
     """
 
+    nominal_plants: PlantParams
+    nominal_roads: AbstractRoad
     plants: PlantParams
     roads: AbstractRoad
     x0: Array
@@ -419,8 +427,8 @@ class Validation(eqx.Module):
             ps.append(jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), nominal, p))
             x0s.append(jnp.concatenate([jnp.zeros((1, 6)), x0]))
         cat = lambda *a: jnp.concatenate(a)  # noqa: E731
-        roads = jax.tree.map(lambda a: jnp.repeat(a, n + 1, 0), roads)
-        return cls(jax.tree.map(cat, *ps), roads, cat(*x0s), n)
+        rep = jax.tree.map(lambda a: jnp.repeat(a, n + 1, 0), roads)
+        return cls(plants, roads, jax.tree.map(cat, *ps), rep, cat(*x0s), n)
 
 
 def _eval_one(ctrl, plant, road, x0, reference, sim, metrics):
@@ -449,11 +457,13 @@ def evaluate_set(problem: Problem, theta, plants=None, roads=None, x0=None) -> d
 
 
 def validate(problem: Problem, theta, validation: Validation, settings: TuneSettings) -> dict:
-    """Score `theta` on the exact plant (`Validation`). **Returns** a dict: `feasible` (every member
-    ok and within `settings.targets`), `J_mean`, `J_max`, `rise_max`, `overshoot_max` (worst
-    member), `n_meet` (members meeting the *requirements* `metrics.rise_max/overshoot_max`) and
-    `n`."""
+    """Score `theta` on the exact plant (`Validation`: both batches, `n` runs in all). **Returns** a
+    dict: `feasible` (every run ok and within `settings.targets`), `J_mean`, `J_max`, `rise_max`,
+    `overshoot_max` (worst run), `n_meet` (runs meeting the *requirements*
+    `metrics.rise_max/overshoot_max`) and `n`."""
+    m0 = evaluate_set(problem, theta, validation.nominal_plants, validation.nominal_roads)
     m = evaluate_set(problem, theta, validation.plants, validation.roads, validation.x0)
+    m = {k: np.concatenate([np.asarray(m0[k]), np.asarray(m[k])]) for k in m}
     rise_t, over_t = (float(v) for v in settings.targets(problem.metrics))
     rise = np.nan_to_num(np.asarray(m["rise_time_s"], dtype=float), nan=np.inf)
     over = np.nan_to_num(np.asarray(m["overshoot_pct"], dtype=float), nan=np.inf)
