@@ -1,6 +1,11 @@
 """avss_jax: the servo-hydraulic quarter-car active suspension of Pedro & Dahunsi (2011) in JAX."""
 
-import jax as _jax
+from . import _runtime
+
+if _runtime.is_cli():  # the `avss` command: every core as a host device, before JAX starts
+    _runtime.configure_devices()
+
+import jax as _jax  # noqa: E402
 
 # MODEL-NOTES 10: the states span ~16 orders of magnitude; float32 loses millimetres of travel.
 _jax.config.update("jax_enable_x64", True)

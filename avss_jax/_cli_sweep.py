@@ -622,6 +622,9 @@ def _chunks(args, cfg, plan, store, stored, done, out, n_proc, me) -> int:
     runner = S.ChunkRunner(plan)
     nc = len(plan.controllers)
     devs = runner.devices
+    from . import _runtime
+
+    _log(_runtime.describe())
     _log(
         f"{plan.n_scenarios} scenarios x {nc} controllers ({', '.join(plan.controllers)}) over "
         f"{', '.join(plan.keys)}; {plan.n_chunks} chunks of {plan.chunk_size} "

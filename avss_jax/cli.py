@@ -288,7 +288,6 @@ def cmd_run(args) -> int:
     from .ensemble import evaluate_members, perturb, spread
     from .experiment import evaluate_jit
     from .metrics import step_metrics
-    from .plotting import write_run_figures
     from .report import table4_markdown
 
     sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
@@ -361,6 +360,8 @@ def cmd_run(args) -> int:
             json.dump({n: m for n, (_, m) in results.items()}, f, indent=2)
         with open(os.path.join(tmp, "table4.md"), "w") as f:
             f.write(table4_markdown({n: m for n, (_, m) in results.items()}, cfg))
+        from .plotting import write_run_figures  # matplotlib loads only to draw (issue 15)
+
         write_run_figures(
             tmp,
             arrays["t"],
@@ -460,8 +461,16 @@ def main(argv: list[str] | None = None) -> int:
         for s in (signal.SIGTERM, signal.SIGHUP):
             handlers[s] = signal.signal(s, _raise_terminated)
     try:
+        from . import _runtime
+
+        if _runtime.STATE.get("error"):
+            raise UserError(_runtime.STATE["error"])
+        if _runtime.is_cli():  # not for `main([...])` called from Python: its JAX is the caller's
+            _runtime.configure_cache()
         if args.command in CHECK_OUT and hasattr(args, "out"):
             check_out(args.out)
+        if args.command != "sweep":  # `avss sweep` says it once its processes have joined
+            print(f"[avss {args.command}] {_runtime.describe()}", flush=True)
         return COMMANDS[args.command](args)
     except (ConfigError, UserError) as e:
         print(f"avss: error: {e}", file=sys.stderr)

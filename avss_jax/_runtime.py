@@ -1,0 +1,134 @@
+"""Process set-up of the `avss` command (issue 15): every core as a host device, and JAX's
+persistent compilation cache. Edge code; the library itself changes nothing in a process that
+merely imports it.
+
+- **Host devices.** The XLA CPU backend is one device unless
+  `--xla_force_host_platform_device_count` says otherwise, and the flag is read once, when the
+  backend starts, which `import avss_jax` does (Module defaults are arrays). So when this process
+  is the `avss` command (`is_cli`: the `avss` script, or `python -m avss_jax.cli`),
+  `avss_jax/__init__.py` calls `configure_devices` before anything else: `XLA_FLAGS` gets one
+  device per core this process may run on (`os.sched_getaffinity`, so a SLURM or `taskset` CPU
+  set is respected; `os.cpu_count()` elsewhere). `AVSS_HOST_DEVICES=N` picks N instead; a
+  device count already in `XLA_FLAGS` is left alone. The setting is in the environment, so the
+  multi-process re-execution of `avss sweep` inherits it. `cli.main([...])` called from Python
+  uses whatever JAX already runs on.
+- **Compilation cache.** `configure_cache` (called by `cli.main`) switches JAX's persistent
+  cache on in `$XDG_CACHE_HOME/avss_jax` (default `~/.cache/avss_jax`), for every compile
+  (`jax_persistent_cache_min_compile_time_secs = 0`), so a second `avss run` of the same config
+  loads its executables instead of compiling them. `AVSS_JAX_CACHE=0` (or `off`) switches it
+  off, `AVSS_JAX_CACHE=/a/folder` moves it; a `JAX_COMPILATION_CACHE_DIR` the user set wins.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+DEVICES_ENV = "AVSS_HOST_DEVICES"
+CACHE_ENV = "AVSS_JAX_CACHE"
+FLAG = "--xla_force_host_platform_device_count"
+MARK_ENV = "AVSS_CLI_PROCESS"  # set by `configure_devices`, read by `is_cli` after a re-exec
+FROM_ENV = "AVSS_CLI_DEVICES_FROM"  # where the device count came from, for the re-exec's line
+
+# What was decided, for the line the command prints (`describe`).
+STATE: dict = {}
+
+
+def cores() -> int:
+    """The CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def is_cli() -> bool:
+    """True when this process was started as the `avss` command (or is its re-execution for
+    several processes, which inherits `MARK_ENV`)."""
+    if os.environ.get(MARK_ENV) == "1" or (sys.argv and os.path.basename(sys.argv[0]) == "avss"):
+        return True
+    argv = list(getattr(sys, "orig_argv", []))
+    return any(argv[i : i + 2] == ["-m", "avss_jax.cli"] for i in range(len(argv)))
+
+
+def configure_devices() -> None:
+    """Ask for one XLA host device per core (module docstring). Must run before the JAX backend
+    starts; a bad `AVSS_HOST_DEVICES` is recorded and reported by `cli.main` as a user error."""
+    os.environ[MARK_ENV] = "1"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if FLAG in flags:
+        STATE["devices_from"] = os.environ.get(FROM_ENV, "XLA_FLAGS")
+        return
+    want = os.environ.get(DEVICES_ENV, "").strip()
+    if want:
+        try:
+            n = int(want)
+            if n < 1:
+                raise ValueError
+        except ValueError:
+            STATE["error"] = f"{DEVICES_ENV}: expected a whole number >= 1, got {want!r}"
+            return
+        STATE["devices_from"] = DEVICES_ENV
+    else:
+        n = cores()
+        STATE["devices_from"] = "all cores"
+    os.environ["XLA_FLAGS"] = f"{flags} {FLAG}={n}".strip()
+    os.environ[FROM_ENV] = STATE["devices_from"]
+
+
+def cache_dir() -> str | None:
+    """The cache folder `configure_cache` uses, or None when switched off."""
+    v = os.environ.get(CACHE_ENV, "").strip()
+    if v.lower() in ("0", "off", "false", "no", "none"):
+        return None
+    if v:
+        return os.path.abspath(os.path.expanduser(v))
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "avss_jax")
+
+
+def configure_cache() -> None:
+    """Switch JAX's persistent compilation cache on (module docstring)."""
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:  # the user's own JAX_COMPILATION_CACHE_DIR
+        STATE["cache"] = jax.config.jax_compilation_cache_dir
+        return
+    path = cache_dir()
+    if path is None:
+        STATE["cache"] = None
+        return
+    try:
+        os.makedirs(path, exist_ok=True)
+        if not os.access(path, os.W_OK):
+            raise PermissionError(f"cannot write in {path}")
+    except OSError as e:
+        STATE["cache"] = None
+        STATE["cache_error"] = str(e)
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    STATE["cache"] = path
+
+
+def describe() -> str:
+    """One line: the devices JAX runs on and where they came from, and the cache."""
+    import jax
+
+    devs = jax.local_devices()
+    kind = devs[0].platform
+    n = len(devs)
+    src = STATE.get("devices_from")
+    if kind != "cpu":
+        how = ""
+    elif src == "all cores":
+        how = f" (all {cores()} cores; {DEVICES_ENV}=N to change)"
+    elif src is not None:
+        how = f" (from {src})"
+    else:
+        how = " (JAX was already running in this process)"
+    cache = STATE.get("cache")
+    c = f"compilation cache {cache} ({CACHE_ENV}=0 to switch off)" if cache else "compilation cache off"
+    if STATE.get("cache_error"):
+        c += f" ({STATE['cache_error']})"
+    return f"jax {jax.__version__} on {n} {kind} device(s){how}; {c}"

@@ -1,0 +1,69 @@
+"""The `avss` command's process set-up (issue 15): every core as a host device, the persistent
+compilation cache, their overrides. Each case is a fresh `avss` process (the device count is
+fixed when JAX starts)."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from avss_jax import _runtime
+
+AVSS = shutil.which("avss") or os.path.join(os.path.dirname(sys.executable), "avss")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+SWEEP = """
+[road]
+kind = "bump"
+t_start = 0.05
+[sim]
+t_final = 0.1
+[[controllers]]
+name = "pid"
+kind = "pid"
+[sweep]
+mode = "grid"
+chunk_size = 4
+[sweep.grid]
+"plant.ms" = [250.0, 300.0, 350.0, 400.0]
+"""
+
+
+def _env(tmp_path, **extra):
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_FLAGS", "AVSS_", "JAX_", "SLURM_"))}
+    env.update(XDG_CACHE_HOME=str(tmp_path / "cache"), JAX_PLATFORMS="cpu", **extra)
+    return env
+
+
+def _avss(tmp_path, args, **extra):
+    return subprocess.run(
+        [AVSS, *args], cwd=ROOT, env=_env(tmp_path, **extra), capture_output=True, text=True, timeout=600
+    )
+
+
+@pytest.mark.skipif(not os.path.exists(AVSS), reason="the avss script is not installed")
+def test_sweep_uses_every_core_and_the_cache(tmp_path):
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text(SWEEP)
+    n = _runtime.cores()
+    r = _avss(tmp_path, ["sweep", str(cfg), "--out", str(tmp_path / "out"), "--no-figures"])
+    assert r.returncode == 0, r.stderr
+    assert f"on {n} cpu device(s) (all {n} cores; AVSS_HOST_DEVICES=N to change)" in r.stderr
+    assert str(tmp_path / "cache" / "avss_jax") in r.stderr
+    info = json.loads((tmp_path / "out" / "sweep_info.json").read_text())
+    assert info["n_devices"] == n
+    assert os.listdir(tmp_path / "cache" / "avss_jax"), "nothing was cached"
+
+
+@pytest.mark.skipif(not os.path.exists(AVSS), reason="the avss script is not installed")
+def test_overrides_and_bad_value(tmp_path):
+    args = ["run", "configs/open_loop.toml", "--out", str(tmp_path / "run"), "--set", "sim.t_final=0.05"]
+    r = _avss(tmp_path, args, AVSS_HOST_DEVICES="3", AVSS_JAX_CACHE="0")
+    assert r.returncode == 0, r.stderr
+    assert "on 3 cpu device(s) (from AVSS_HOST_DEVICES); compilation cache off" in r.stdout
+    assert not (tmp_path / "cache" / "avss_jax").exists()
+    r = _avss(tmp_path, args, AVSS_HOST_DEVICES="zero")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "AVSS_HOST_DEVICES" in r.stderr, r.stderr
