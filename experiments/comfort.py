@@ -66,7 +66,8 @@ def markdown() -> str:
                 f"of the samples, through a valve lag of tau = {float(p.tau) * 1e3:.3g} ms "
                 f"(|1/(1 + j 2 pi f tau)| = {abs(1 / (1 + 2j * np.pi * 4 * float(p.tau))):.2f} at 4 Hz, "
                 f"{abs(1 / (1 + 2j * np.pi * 8 * float(p.tau))):.2f} at 8 Hz, the band Wk weights most). "
-                f"Otherwise the oil column is a spring of alpha A^2 = {float(p.alpha * p.A**2) / 1e6:.3g} MN/m "
+                "Otherwise the oil column is a spring of alpha A^2 = "
+                f"{float(p.alpha * p.A**2) / 1e6:.3g} MN/m "
                 f"in parallel with the {float(p.ks_lin) / 1e3:.3g} kN/m suspension spring.\n"
             )
     return "\n".join(lines) + "\n" + budget

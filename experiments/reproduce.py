@@ -25,6 +25,8 @@ the sections and checks that the README's blocks equal what they render. Section
   in the `test` extra).
 - `sweep`: `avss sweep configs/sweep_speed_height.toml` (V x a, 8 x 8): per controller, the
   scenarios that meet the requirements and those that beat the Table 2 PID on J.
+- `comfort`: `python -m experiments.comfort`: comfort and road holding of every controller as
+  ratios to passive, on the bump and on ISO 8608 class C at 20 m/s, and the valve budget.
 
 Figures, tables and JSON go to `--out`: `NAME.md` per section, `results.json`, and each command's
 own output folder (`run_paper/`, `tune/`, `tune_robust/`).
@@ -43,7 +45,7 @@ import numpy as np
 
 from avss_jax import cli
 
-SECTIONS = ("model", "zn", "identify", "tune", "paper", "accuracy", "sweep")
+SECTIONS = ("model", "zn", "identify", "tune", "paper", "accuracy", "sweep", "comfort")
 README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
 CONFIGS = os.path.join(os.path.dirname(README), "configs")
 
@@ -326,6 +328,12 @@ def section_sweep(out: str, results: dict) -> str:
     return "\n".join(lines)
 
 
+def section_comfort(out: str, results: dict) -> str:
+    from experiments import comfort
+
+    return comfort.markdown().strip()
+
+
 RUNNERS = {
     "model": section_model,
     "zn": section_zn,
@@ -334,6 +342,7 @@ RUNNERS = {
     "paper": section_paper,
     "accuracy": section_accuracy,
     "sweep": section_sweep,
+    "comfort": section_comfort,
 }
 
 
