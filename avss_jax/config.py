@@ -23,7 +23,7 @@ from .controllers.pid import PID
 from .metrics import MetricSettings
 from .params import ParameterError, PlantParams
 from .reference import DEFAULT_STEP_LEVELS, DEFAULT_STEP_TIMES, Prefilter, StepSequence
-from .roads import ISO8608, ISO8608_CLASSES, AbstractRoad, Bump, Flat, Sine, Step
+from .roads import GD0_MAX, ISO8608, ISO8608_CLASSES, AbstractRoad, Bump, Flat, Sine, Step
 from .simulate import ADAPTIVE_ONLY, SOLVERS, Simulator
 
 
@@ -72,6 +72,9 @@ ROAD_SCHEMAS = {
     "sine": {"amplitude": (float, 0.01), "freq": (float, 1.5), "t_start": (float, 0.0)},
     "iso8608": {
         "road_class": (str, "C"),
+        # issue 17: the roughness Gd(n0) in m^3, traced (a sweep axis); given, it replaces the
+        # class's geometric mean (the class then names only the default)
+        "Gd0": (float, None),
         "V": (float, 30.0),
         "seed": (int, 0),
         "n_terms": (int, 200),
@@ -345,6 +348,11 @@ def _check_semantics(cfg):
             raise ConfigError(f"road.seed: must be >= 0, got {road['seed']}")
         if road["t_fade"] < 0:
             raise ConfigError(f"road.t_fade: must be >= 0, got {road['t_fade']}")
+        if "Gd0" in road and not 0 < road["Gd0"] <= GD0_MAX:
+            raise ConfigError(
+                f"road.Gd0: must be in (0, {GD0_MAX:g}] m^3 (ISO 8608 class means: A 1.6e-05, "
+                f"B 6.4e-05, C 0.000256, D 0.001024, ... H 0.262), got {road['Gd0']!r}"
+            )
     for c in cfg["controllers"]:
         key = f"controllers.{c['name']}"
         if c.get("u_max") is not None and c["u_max"] <= 0:
@@ -422,6 +430,7 @@ def build_road(road: dict) -> AbstractRoad:
             key=jax.random.key(args["seed"]),
             n_terms=args["n_terms"],
             t_fade=args["t_fade"],
+            Gd0=args.get("Gd0"),
         )
     except ParameterError as e:
         raise ConfigError(f"road.{e.field}: {str(e).split(' ', 1)[1]}") from None

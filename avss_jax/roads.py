@@ -14,7 +14,17 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .params import _f, check_nonnegative, check_positive
 
-__all__ = ["AbstractRoad", "Flat", "Bump", "Step", "Sine", "ISO8608", "ISO8608_CLASSES"]
+__all__ = [
+    "AbstractRoad",
+    "Flat",
+    "Bump",
+    "Step",
+    "Sine",
+    "ISO8608",
+    "ISO8608_CLASSES",
+    "GD0_MAX",
+    "iso8608_class_of",
+]
 
 
 class AbstractRoad(eqx.Module):
@@ -83,6 +93,18 @@ class Sine(AbstractRoad):
 
 # ISO 8608 displacement PSD at n0 = 0.1 cycle/m, geometric mean of each class (m^3).
 ISO8608_CLASSES = {c: 16e-6 * 4.0**i for i, c in enumerate("ABCDEFGH")}
+# The largest roughness accepted (m^3): above class H's upper limit (2 x its mean, 0.52 m^3), so
+# that a value typed in 1e-6 m^3 (`Gd0 = 256` for class C) is refused rather than run.
+GD0_MAX = 1.0
+
+
+def iso8608_class_of(Gd0: float) -> str | None:
+    """The ISO 8608 class whose range holds `Gd0` (m^3), or None outside A-H. Each class spans a
+    factor 4 around its geometric mean, from half to twice it (A: below 32e-6 m^3)."""
+    for c, g in ISO8608_CLASSES.items():
+        if (c == "A" and 0 < Gd0 < 2 * g) or g / 2 <= Gd0 < 2 * g:
+            return c
+    return None
 
 
 N0 = 0.1  # ISO 8608 reference spatial frequency (cycle/m)
@@ -101,6 +123,10 @@ class ISO8608(AbstractRoad):
     octave's power and the road 1.87x the variance, issue 14.) Phases `phi_i` are uniform from
     the seed. Use `ISO8608.make`. The profile is faded in linearly over `t_fade` seconds so that
     the car, which starts at rest at w = 0, does not see a step at t = 0.
+
+    `Gd0` is a traced leaf, so a sweep over roughness (`road.Gd0`, e.g. the class means
+    16e-6, 64e-6, 256e-6, 1024e-6 m^3 for A-D) does not recompile; `make(Gd0=...)` sets it
+    directly, in place of the class's geometric mean.
     """
 
     Gd0: Float[Array, ""]
@@ -124,9 +150,12 @@ class ISO8608(AbstractRoad):
         n_min: float = 0.011,
         n_max: float = 2.83,
         t_fade: float = 0.5,
+        Gd0: float | None = None,
     ) -> ISO8608:
         if road_class not in ISO8608_CLASSES:
             raise ValueError(f"road class must be one of A-H, got {road_class!r}")
+        if Gd0 is not None and not 0 < Gd0 <= GD0_MAX:
+            raise ValueError(f"Gd0 must be in (0, {GD0_MAX:g}] m^3, got {Gd0!r}")
         if not 0 < n_min < n_max or n_terms < 1:
             raise ValueError(f"need 0 < n_min < n_max and n_terms >= 1, got {n_min}, {n_max}, {n_terms}")
         edges = np.geomspace(n_min, n_max, n_terms + 1)
@@ -134,7 +163,7 @@ class ISO8608(AbstractRoad):
         band = N0**2 * (1 / edges[:-1] - 1 / edges[1:])
         phase = jax.random.uniform(key, (n_terms,), maxval=2 * np.pi)
         return cls(
-            jnp.asarray(ISO8608_CLASSES[road_class]),
+            jnp.asarray(ISO8608_CLASSES[road_class] if Gd0 is None else Gd0, dtype=float),
             jnp.asarray(V, dtype=float),
             jnp.asarray(n),
             jnp.asarray(band),
