@@ -8,6 +8,12 @@ returns and writes PNGs.
   limit, ...) are marked with a black cross. With one swept key the "heatmaps" are curves.
 - `heatmap_pass_fail.png`: meets the requirements (rise time and overshoot), misses them, or the
   run failed; for a grid with other swept keys, the fraction of passing scenarios in the cell.
+- `heatmap_body_acc_wk_rms.png`, `heatmap_tyre_load_rms_ratio.png` (issue 17, when the table has
+  them): ISO 2631 Wk-weighted body acceleration RMS and RMS dynamic tyre load over static, drawn
+  as above; with a passive controller in the sweep, as ratios to passive on the same scenario.
+- `comfort_scatter.png` (issue 17): comfort against road holding, one point per controller and
+  scenario: x the Wk-weighted body acceleration RMS (its ratio to passive when the sweep has a
+  passive controller), y the RMS and (second panel) peak dynamic tyre load over static.
 - `distributions.png`: per controller, the distribution of each metric, and the status counts.
 - `side_by_side.png`: the controllers on the same scenarios: J of each against the first
   controller's, box plots, and pass/fail counts.
@@ -24,6 +30,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap, LogNorm  # noqa: E402
 
+from .roads import iso8608_class_of  # noqa: E402
+
 HEAT_METRICS = (
     ("J", "J, eq (17)"),
     ("rise_time_s", "rise time [s]"),
@@ -32,6 +40,10 @@ HEAT_METRICS = (
     ("travel_max", "max |travel| [m]"),
 )
 DIST_METRICS = HEAT_METRICS + (("control_peak_pct", "peak |u| [% of u_max]"),)
+COMFORT_METRICS = (
+    ("body_acc_wk_rms", "comfort: Wk-weighted body acc. RMS [m/s^2]"),
+    ("tyre_load_rms_ratio", "road holding: RMS dynamic tyre load / static"),
+)
 
 
 def _save(fig, path):
@@ -86,11 +98,18 @@ def _worst(v):
     return np.max(v) if v.size else np.nan
 
 
+def _tick_label(key, v):
+    if key == "road.Gd0":  # roughness: name the ISO 8608 class it falls in
+        c = iso8608_class_of(float(v))
+        return f"{c} ({v:.3g})" if c else f"{v:.3g}"
+    return f"{v:.4g}"
+
+
 def _ticks(ax, xs, ys, kx, ky):
     step_x = max(1, xs.size // 8)
     step_y = max(1, ys.size // 8)
-    ax.set_xticks(np.arange(xs.size)[::step_x], [f"{v:.4g}" for v in xs[::step_x]], fontsize=7)
-    ax.set_yticks(np.arange(ys.size)[::step_y], [f"{v:.4g}" for v in ys[::step_y]], fontsize=7)
+    ax.set_xticks(np.arange(xs.size)[::step_x], [_tick_label(kx, v) for v in xs[::step_x]], fontsize=7)
+    ax.set_yticks(np.arange(ys.size)[::step_y], [_tick_label(ky, v) for v in ys[::step_y]], fontsize=7)
     ax.set(xlabel=kx, ylabel=ky)
 
 
@@ -295,6 +314,66 @@ def side_by_side(cols, plan, path):
     _save(fig, path)
 
 
+def _passive_name(plan):
+    names = [c["name"] for c in plan.cfg["controllers"] if c["kind"] == "passive"]
+    return names[0] if names else None
+
+
+def _ratio_column(cols, metric, passive):
+    """`metric` of every row over the passive controller's value on the same scenario (NaN where
+    passive failed or is not positive)."""
+    v = np.asarray(cols[metric], dtype=float)
+    ref = cols["controller"] == passive
+    ok = (cols["status"][ref] == "ok") & (np.asarray(cols[metric][ref], dtype=float) > 0)
+    base = np.full(int(cols["scenario"].max()) + 1, np.nan)
+    base[cols["scenario"][ref][ok]] = v[ref][ok]
+    return v / base[cols["scenario"]]
+
+
+def comfort_scatter(cols, plan, path):
+    """Comfort against road holding, one point per controller and scenario (module docstring)."""
+    passive = _passive_name(plan)
+    if passive is not None:
+        x = _ratio_column(cols, "body_acc_wk_rms", passive)
+        xlabel = f"Wk-weighted body acc. RMS / {passive}'s (same scenario)"
+    else:
+        x = np.asarray(cols["body_acc_wk_rms"], dtype=float)
+        xlabel = "Wk-weighted body acc. RMS [m/s^2]"
+    panels = (
+        ("tyre_load_rms_ratio", "RMS dynamic tyre load / static"),
+        ("tyre_load_ratio_peak", "peak tyre load / static"),
+    )
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    ok = cols["status"] == "ok"
+    for ax, (metric, ylabel) in zip(axes, panels):
+        y = np.asarray(cols[metric], dtype=float)
+        for name in plan.controllers:
+            sel = cols["controller"] == name
+            good = sel & ok & np.isfinite(x) & np.isfinite(y)
+            bad = sel & ~ok & np.isfinite(x) & np.isfinite(y)
+            (pts,) = ax.plot(x[good], y[good], "o", ms=4, alpha=0.8, label=f"{name} ({int(good.sum())})")
+            if bad.any():
+                ax.plot(x[bad], y[bad], "x", color=pts.get_color(), ms=5)
+        if metric == "tyre_load_ratio_peak":
+            ax.axhline(1.0, color="k", lw=0.6, ls=":")  # past the static load: the tyre lifts off
+            ax.axhline(2.0, color="k", lw=0.6, ls="--")
+        if passive is not None:
+            ax.axvline(1.0, color="k", lw=0.6, ls="--")
+        xv = _finite(x[ok])
+        if xv.size and xv.min() > 0 and xv.max() / xv.min() > 20:
+            ax.set_xscale("log")
+        ax.set(xlabel=xlabel, ylabel=ylabel)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, title="controller (runs ok)", title_fontsize=8)
+    keys = " x ".join(plan.keys)
+    fig.suptitle(
+        f"Comfort against road holding over {plan.n_scenarios} scenarios ({keys}); x: a failed run, "
+        "measured up to its failure; lower left is better",
+        fontsize=10,
+    )
+    _save(fig, path)
+
+
 def write_sweep_figures(fig_dir: str, plan, cols: dict) -> list[str]:
     """All the sweep figures into `fig_dir`; returns the paths written."""
     os.makedirs(fig_dir, exist_ok=True)
@@ -304,8 +383,23 @@ def write_sweep_figures(fig_dir: str, plan, cols: dict) -> list[str]:
             p = os.path.join(fig_dir, f"heatmap_{metric}.png")
             heatmap(cols, plan, metric, label, p)
             paths.append(p)
+        passive = _passive_name(plan)
+        for metric, label in COMFORT_METRICS:
+            if metric not in cols:
+                continue
+            shown = cols
+            if passive is not None:
+                shown = {**cols, metric: _ratio_column(cols, metric, passive)}
+                label = f"{label.split(' [')[0]} / {passive}'s"
+            p = os.path.join(fig_dir, f"heatmap_{metric}.png")
+            heatmap(shown, plan, metric, label, p)
+            paths.append(p)
         p = os.path.join(fig_dir, "heatmap_pass_fail.png")
         pass_fail_heatmap(cols, plan, p)
+        paths.append(p)
+    if "body_acc_wk_rms" in cols and "tyre_load_rms_ratio" in cols:
+        p = os.path.join(fig_dir, "comfort_scatter.png")
+        comfort_scatter(cols, plan, p)
         paths.append(p)
     elif len(plan.spec.plot) == 1:
         p = os.path.join(fig_dir, "metrics_vs_" + plan.spec.plot[0].replace(".", "_") + ".png")

@@ -622,6 +622,18 @@ SUMMARY_METRICS = (
     "travel_max",
     "tyre_deflection_rms",
     "tyre_load_ratio_peak",
+    "body_acc_wk_rms",
+    "tyre_load_rms_ratio",
+    "time_off_ground_s",
+    "travel_rms",
+)
+# issue 17: with a passive controller in the sweep, each controller's ratio to it, per scenario.
+RATIO_METRICS = (
+    "body_acc_wk_rms",
+    "body_acc_rms",
+    "tyre_load_rms_ratio",
+    "tyre_load_ratio_peak",
+    "travel_rms",
 )
 
 
@@ -673,6 +685,43 @@ def summarize(plan: SweepPlan, cols: dict[str, np.ndarray]) -> dict:
                     entry[f"p{p}"] = float(np.percentile(v[fin], p))
             d["metrics"][metric] = entry
         out["controllers"][name] = d
+    passive = [c["name"] for c in plan.cfg["controllers"] if c["kind"] == "passive"]
+    if passive:
+        out["ratio_to_passive"] = ratios_to_passive(plan, cols, passive[0])
+    return out
+
+
+def ratios_to_passive(plan: SweepPlan, cols: dict[str, np.ndarray], passive: str) -> dict:
+    """Per controller and metric of `RATIO_METRICS`, the ratio to the passive controller's value
+    on the same scenario, over the scenarios where both runs have status `ok` and finite,
+    positive values: `n`, `median`, `min`, `max` (with its swept values) and `n_below_1` (the
+    scenarios where the controller beats passive). Below 1 is better for every one of them."""
+    out = {"reference": passive}
+    ref = cols["controller"] == passive
+    ref_ok = cols["status"][ref] == "ok"
+    for name in plan.controllers:
+        sel = cols["controller"] == name
+        ok = ref_ok & (cols["status"][sel] == "ok")
+        d = {}
+        for metric in RATIO_METRICS:
+            if metric not in cols:
+                continue
+            a = np.asarray(cols[metric][sel], dtype=float)
+            b = np.asarray(cols[metric][ref], dtype=float)
+            good = ok & np.isfinite(a) & np.isfinite(b) & (b > 0)
+            r = a[good] / b[good]
+            entry = {"n": int(good.sum())}
+            if r.size:
+                i = int(cols["scenario"][sel][good][np.argmax(r)])
+                entry.update(
+                    median=float(np.median(r)),
+                    min=float(r.min()),
+                    max=float(r.max()),
+                    max_at={k: float(plan.values[i, j]) for j, k in enumerate(plan.keys)},
+                    n_below_1=int((r < 1).sum()),
+                )
+            d[metric] = entry
+        out[name] = d
     return out
 
 
@@ -697,5 +746,6 @@ __all__ = [
     "set_args",
     "assemble",
     "summarize",
+    "ratios_to_passive",
     "to_host",
 ]
