@@ -15,10 +15,14 @@ the sections and checks that the README's blocks equal what they render. Section
   validation fits.
 - `tune`: `avss tune configs/tune_fbl.toml` and `configs/tune_fbl_robust.toml`, from the paper's
   poles (39): before/after on the exact plant, the validation ensemble, held-out worst-case J.
+- `starts`: `avss tune configs/tune_fbl.toml` again from the paper's poles moved by +-1e-9
+  relative (another machine's rounding), next to the nominal start.
 - `paper`: `avss run configs/paper.toml` (its `[ensemble]` of 8 members) with `fbl_tuned` set to
   the poles the `tune` section found (so the table is that of this code, not of a pasted result):
   Table 4 with each metric's [min, max] over the ensemble and the members meeting the
   requirements.
+- `tail`: a larger ensemble (64 members, another seed) of the tuned and the hand-picked FBL on
+  the eq (5) bump: how often a 1e-9 perturbation breaks the requirements.
 - `accuracy`: the closed loop's integration error. Each run's recorded inputs are replayed on
   the exact plant with SciPy's DOP853 (rtol 1e-13), restarted at every sample and at the bump's
   kinks; the block gives the largest travel difference at `sim.n_sub` = 1 and 2 (needs SciPy,
@@ -45,7 +49,7 @@ import numpy as np
 
 from avss_jax import cli
 
-SECTIONS = ("model", "zn", "identify", "tune", "paper", "accuracy", "sweep", "comfort")
+SECTIONS = ("model", "zn", "identify", "tune", "starts", "paper", "tail", "accuracy", "sweep", "comfort")
 README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
 CONFIGS = os.path.join(os.path.dirname(README), "configs")
 
@@ -198,6 +202,72 @@ def section_tune(out: str, results: dict) -> str:
     return "\n".join(lines)
 
 
+START_RELS = (1e-9, -1e-9)
+
+
+def section_starts(out: str, results: dict) -> str:
+    with open(os.path.join(CONFIGS, "tune_fbl.toml"), "rb") as f:
+        import tomllib
+
+        poles = next(c["poles"] for c in tomllib.load(f)["controllers"] if c["name"] == "fbl")
+    lines = [
+        "| start | poles (rad/s) | J | rise [s] | overshoot [%] | validation runs meeting | selected |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    runs = [("paper's (39)", results["tune_nominal"])]
+    for k, rel in enumerate(START_RELS):
+        moved = [[re * (1 + rel), im * (1 + rel)] for re, im in poles]
+        d = os.path.join(out, f"tune_start{k}")
+        _main(
+            ["tune", os.path.join(CONFIGS, "tune_fbl.toml"), "--out", d, "--quiet"]
+            + ["--set", f"controllers.fbl.poles={json.dumps(moved)}"]
+        )
+        with open(os.path.join(d, "metrics.json")) as f:
+            m = json.load(f)
+        results[f"tune_start{k}"] = m
+        runs.append((f"x (1 {'+' if rel > 0 else '-'} 1e-9)", m))
+    for label, m in runs:
+        a, v, sel = m["after"], m["after"]["validation"], m["selection"]
+        s = a["tuning"]
+        lines.append(
+            f"| {label} | {_poles(a['poles'])} | {_g(s['J_worst'])} | {_g(s['rise_time_s_worst'])} "
+            f"| {_g(s['overshoot_pct_worst'])} | {v['n_meet']}/{v['n']} "
+            f"| iteration {sel['iteration']}{' (meets the targets)' if v['feasible'] else ''} |"
+        )
+    return "\n".join(lines)
+
+
+def section_tail(out: str, results: dict) -> str:
+    import jax.numpy as jnp
+
+    from avss_jax.config import build
+    from avss_jax.ensemble import evaluate_members, perturb, spread
+
+    sets = ["ensemble.n=0"]
+    tuned = (results.get("tune_nominal") or {}).get("after")
+    if tuned is not None:
+        sets += [f"controllers.fbl_tuned.poles={json.dumps(tuned['poles'])}"]
+    scen = build(cli.read_config(os.path.join(CONFIGS, "paper.toml"), sets))
+    plants, x0 = perturb(scen.plant, 64, 1e-9, seed=7)
+    lines = [
+        "| controller | members meeting (of 64) | rise [s] | overshoot [%]: median, max |",
+        "|---|---|---|---|",
+    ]
+    tail = {}
+    for name in ("fbl_tuned", "fbl_fast"):
+        m = evaluate_members(
+            plants, jnp.asarray(x0), scen.road, scen.controllers[name], scen.reference, scen.sim, scen.metrics
+        )
+        e = spread(m, True)
+        tail[name] = e
+        r, o = e["rise_time_s"], e["overshoot_pct"]
+        lines.append(
+            f"| {name} | {e['n_meet']} | {_g(r['min'])}-{_g(r['max'])} | {_g(o['median'])}, {_g(o['max'])} |"
+        )
+    results["tail"] = tail
+    return "\n".join(lines)
+
+
 def section_paper(out: str, results: dict) -> str:
     argv = ["run", os.path.join(CONFIGS, "paper.toml"), "--out", os.path.join(out, "run_paper")]
     tuned = (results.get("tune_nominal") or {}).get("after")
@@ -339,6 +409,8 @@ RUNNERS = {
     "zn": section_zn,
     "identify": section_identify,
     "tune": section_tune,
+    "starts": section_starts,
+    "tail": section_tail,
     "paper": section_paper,
     "accuracy": section_accuracy,
     "sweep": section_sweep,

@@ -4,11 +4,9 @@ headline claims hold from perturbed starts (slow: the full 5 s runs, about 8 min
 from __future__ import annotations
 
 import json
-import tomllib
 
 import pytest
 
-from avss_jax import cli
 from experiments import reproduce
 
 
@@ -44,20 +42,14 @@ def _meets(m: dict) -> None:
 
 
 @pytest.mark.slow
-def test_tuner_meets_the_requirements_from_three_starts_1e9_apart(reproduced, tmp_path):
+def test_tuner_meets_the_requirements_from_three_starts_1e9_apart(reproduced):
     """`avss tune configs/tune_fbl.toml` from the paper's poles (39) and from two starts moved by
-    1e-9 relative (another machine's rounding): each ends meeting the requirements on the exact
-    plant, with J below the start's, and in at least 90 % of its validation runs."""
-    out, _, results = reproduced
-    _meets(results["tune_nominal"])
-    with open(reproduce.CONFIGS + "/tune_fbl.toml", "rb") as f:
-        poles = next(c["poles"] for c in tomllib.load(f)["controllers"] if c["name"] == "fbl")
-    for k, rel in enumerate((1e-9, -1e-9)):
-        moved = [[re * (1 + rel), im * (1 + rel)] for re, im in poles]
-        d = tmp_path / f"start{k}"
-        args = ["tune", reproduce.CONFIGS + "/tune_fbl.toml", "--out", str(d), "--quiet"]
-        assert cli.main(args + ["--set", f"controllers.fbl.poles={json.dumps(moved)}"]) == 0
-        _meets(json.loads((d / "metrics.json").read_text()))
+    1e-9 relative (another machine's rounding; the reproduce command's `starts` section): each
+    ends meeting the requirements on the exact plant, with J below the start's, and in at least
+    90 % of its validation runs."""
+    _, _, results = reproduced
+    for key in ("tune_nominal", "tune_start0", "tune_start1"):
+        _meets(results[key])
 
 
 @pytest.mark.slow
@@ -70,6 +62,15 @@ def test_paper_run_tuned_fbl_meets_in_every_ensemble_member(reproduced):
     assert tuned["J"] < m["pid"]["J"] and tuned["ensemble"]["J"]["max"] < m["pid"]["ensemble"]["J"]["min"]
     for name, mm in m.items():  # every column reports its spread
         assert mm["ensemble"]["n"] == 8 and mm["ensemble"]["verdict"] in ("met", "fragile", "not met")
+
+
+@pytest.mark.slow
+def test_tail_of_the_tuned_fbl_is_thin(reproduced):
+    _, _, results = reproduced
+    tail = results["tail"]
+    assert tail["fbl_tuned"]["n"] == 64
+    assert tail["fbl_tuned"]["n_meet"] >= 60  # measured 64 of 64; a 2-5 % tail is the loop's
+    assert tail["fbl_tuned"]["n_meet"] >= tail["fbl_fast"]["n_meet"]
 
 
 @pytest.mark.slow
