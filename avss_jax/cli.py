@@ -285,10 +285,14 @@ def write_toml(path: str, cfg: dict):
 
 
 def cmd_run(args) -> int:
+    import jax
+
     from .ensemble import evaluate_members, perturb, spread
     from .experiment import evaluate_jit
     from .metrics import step_metrics
     from .report import table4_markdown
+
+    step_metrics = jax.jit(step_metrics)  # one cached executable, not ~400 eager ops (issue 15)
 
     sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
     cfg = read_config(args.config, sets)
@@ -443,6 +447,13 @@ def _plugins() -> dict:
 CHECK_OUT = ("run", "identify", "tune")
 
 
+def _preload_plotting():
+    try:
+        from . import plotting  # noqa: F401
+    except Exception:  # the import in `cmd_run` reports it
+        pass
+
+
 def _raise_terminated(signum, frame):
     raise Terminated(signum)
 
@@ -471,6 +482,10 @@ def main(argv: list[str] | None = None) -> int:
             check_out(args.out)
         if args.command != "sweep":  # `avss sweep` says it once its processes have joined
             print(f"[avss {args.command}] {_runtime.describe()}", flush=True)
+        if args.command == "run" and _runtime.is_cli():
+            # matplotlib takes ~1 s to import: load it beside the JAX work (which releases the
+            # GIL while it compiles, loads and runs); `cmd_run`'s own import then finds it.
+            threading.Thread(target=_preload_plotting, daemon=True).start()
         return COMMANDS[args.command](args)
     except (ConfigError, UserError) as e:
         print(f"avss: error: {e}", file=sys.stderr)

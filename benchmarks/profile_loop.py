@@ -1,10 +1,12 @@
 """Per-kernel profile of the vmapped closed loop (the profile behind the README's "gaps").
 
-    XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true python -m benchmarks.profile_loop pid 1024
+    XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true python -m benchmarks.profile_loop pid 1024 [batch]
 
 Runs the workload-b closed loop (`bench_trajectory.scenario`, J per sprung mass) for a batch of
 `B` on a 0.5 s horizon under `jax.profiler.trace`, then prints the XLA kernels (thunks) by total
-time: the `while` is the whole loop, the fusions inside it are the per-step kernels.
+time: the `while` is the whole loop, the fusions inside it are the per-step kernels. With `batch`,
+the loop is `avss_jax.batch_loop.batch_metrics` (component-major state, J in the carry) instead of
+`vmap(simulate)`.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from .bench_trajectory import scenario
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    name, B = (list(argv) + ["pid", "1024"][len(argv) :])[:2]
+    name, B, loop = (list(argv) + ["pid", "1024", "simulate"][len(argv) :])[:3]
     plant, road, ref, _, ctrls = scenario()
     c, sim = ctrls[name], av.Simulator(t_final=0.5)
 
@@ -37,7 +39,18 @@ def main(argv=None) -> int:
         s = av.simulate(p, road, cc, ref, sim)
         return jnp.mean(((s.y - s.y_ref) / 0.1) ** 2 + (s.u / p.u_max) ** 2), s.status
 
-    f = jax.jit(jax.vmap(one))
+    def batch(ms):
+        from avss_jax.batch_loop import batch_axes, batch_metrics
+
+        p = dataclasses.replace(plant, ms=ms)
+        cc, ca = (c, None) if name == "pid" else (dataclasses.replace(c, model=p.smoothed()), None)
+        if name != "pid":
+            ca = batch_axes(c, lambda q: q.model.ms)
+        axes = (batch_axes(plant, lambda q: q.ms), None, ca)
+        m = batch_metrics(p, road, cc, ref, sim, av.MetricSettings(), axes=axes, batch=ms.shape[0])
+        return m["J"], m["status"]
+
+    f = jax.jit(batch) if loop == "batch" else jax.jit(jax.vmap(one))
     ms = jnp.linspace(250.0, 330.0, int(B))
     jax.block_until_ready(f(ms))
     with tempfile.TemporaryDirectory() as d:
@@ -50,7 +63,7 @@ def main(argv=None) -> int:
         if e.get("ph") == "X" and not e["name"].startswith(("$", "ThunkExecutor", "end:")):
             agg[e["name"]][0] += 1
             agg[e["name"]][1] += e.get("dur", 0)
-    print(f"{name}, batch {B}, {sim.n_steps} steps: kernel, calls, total ms")
+    print(f"{name}, batch {B}, {sim.n_steps} steps, {loop}: kernel, calls, total ms")
     for k, (n, us) in sorted(agg.items(), key=lambda kv: -kv[1][1])[:25]:
         print(f"{us / 1e3:9.1f} ms {n:7d}  {k[:90]}")
     return 0

@@ -28,6 +28,7 @@ MODULES = [
     "bench_grad",
     "bench_lm",
     "bench_compile",
+    "bench_startup",
 ]
 OWN = {"bench_trajectory", "bench_batch", "bench_compile"}
 
