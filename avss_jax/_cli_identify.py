@@ -167,6 +167,10 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     cfg = read_config(args.config, args.set)
+    if isinstance(cfg.get("identify"), dict) and cfg["identify"].get("kind", "nniol") == "lie":
+        from ._cli_identify_lie import run_lie  # issue 12: the Lie-derivative networks
+
+        return run_lie(args, cfg)
     u_max = cfg["plant"]["u_max"]
     idc = resolve_identify(cfg.get("identify", {}), u_max)
 
