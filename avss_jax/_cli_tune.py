@@ -50,6 +50,8 @@ _SETTINGS_FLOATS = (
     "w_guard",
     "w_saturation",
     "w_travel",
+    "w_comfort",
+    "w_tyre",
     "beta",
     "kappa_rise",
     "kappa_overshoot",
@@ -80,6 +82,7 @@ TUNE_SCHEMA = {
     "schedule": (str, "cosine"),
     "patience": (int, 0),
     "prefilter": (bool, True),
+    "sky": (bool, False),  # fbl_sky: tune its sky gain too (log-parameterised, from its value)
     "members": (int, 1),
     "jitter_t_start": (float, 0.005),
     "jitter_V": (float, 0.01),
@@ -129,13 +132,20 @@ def resolve_tune(cfg: dict) -> dict:
     for k, (_, default) in TUNE_SCHEMA.items():
         if k not in t and default is not None:
             t[k] = copy.deepcopy(default)
-    fbls = [c for c in cfg["controllers"] if c["kind"] == "fbl"]
+    fbls = [c for c in cfg["controllers"] if c["kind"] in ("fbl", "fbl_sky")]
     if "controller" not in t:
         if len(fbls) != 1:
             raise ConfigError("tune.controller: name the fbl controller to tune")
         t["controller"] = fbls[0]["name"]
     if t["controller"] not in [c["name"] for c in fbls]:
         raise ConfigError(f"tune.controller: no fbl controller named {t['controller']!r}")
+    kind = next(c for c in fbls if c["name"] == t["controller"])
+    if t["sky"] and kind["kind"] != "fbl_sky":
+        raise ConfigError(f"tune.sky: tunes a fbl_sky controller's sky gain; {t['controller']!r} is fbl")
+    if t["sky"] and not kind["sky"] > 0:
+        raise ConfigError(
+            f"tune.sky: the starting sky gain must be > 0 (log-parameterised), got {kind['sky']}"
+        )
     if not t["factors"] or any(f not in FACTORS for f in t["factors"]):
         raise ConfigError(f"tune.factors: each must be one of {', '.join(FACTORS)}")
     if sum(1 if f == "real" else 2 for f in t["factors"]) != 4:
@@ -239,7 +249,9 @@ def run(args) -> int:
     plants, roads, rows = make_scenarios(scen.plant, scen.road, **t["scenarios"])
     members = t["members"]
     jp, jr = jitter(plants, roads, members, t["jitter_t_start"], t["jitter_V"], t["seed"])
-    problem = Problem(param, ctrl, jp, jr, scen.reference, scen.sim, scen.metrics, t["prefilter"], members)
+    problem = Problem(
+        param, ctrl, jp, jr, scen.reference, scen.sim, scen.metrics, t["prefilter"], members, t["sky"]
+    )
     try:
         theta0 = problem.theta0(cdict["poles"])
     except ValueError as e:
@@ -270,7 +282,8 @@ def run(args) -> int:
             return
         re, im = param.poles(jnp.asarray(row["theta"][: param.n_params]))
         poles = ", ".join(f"{r:.3g}{'' if abs(i) < 1e-9 else f'{i:+.3g}j'}" for r, i in zip(re, im))
-        pf = f"  prefilter {math.exp(row['theta'][-1]):.3g}" if t["prefilter"] else ""
+        pf = f"  prefilter {math.exp(row['theta'][param.n_params]):.3g}" if t["prefilter"] else ""
+        pf += f"  sky {math.exp(row['theta'][-1]):.4g} s" if t["sky"] else ""
         val = ""
         if "val_feasible" in row:
             val = (
@@ -294,11 +307,15 @@ def run(args) -> int:
         validation=validation,
         patience=t["patience"],
     )
-    base = Problem(param, ctrl, plants, roads, scen.reference, scen.sim, scen.metrics, t["prefilter"])
+    base = Problem(
+        param, ctrl, plants, roads, scen.reference, scen.sim, scen.metrics, t["prefilter"], tune_sky=t["sky"]
+    )
 
     def check(theta):
         c = base.controller_at(jnp.asarray(theta))
         out = {"poles": param.as_list(theta[: param.n_params]), "prefilter_pole": float(c.prefilter.pole)}
+        if t["sky"]:
+            out["sky"] = float(c.sky)
         out["tuning"] = _summary(evaluate_set(base, theta), rows)
         if validation is not None:
             out["validation"] = validate(base, theta, validation, settings)
@@ -313,6 +330,8 @@ def run(args) -> int:
         if c["name"] == name:
             c["poles"] = after["poles"]
             c["prefilter_pole"] = after["prefilter_pole"]
+            if "sky" in after:
+                c["sky"] = after["sky"]
             if c.get("u_max") is None:
                 c.pop("u_max", None)
     for sec in ("model", "metrics"):  # resolve() fills None defaults: leave them implicit
@@ -321,15 +340,18 @@ def run(args) -> int:
         "iteration": res.best_iteration,
         "iterations_run": len(res.history) - 1,
         "stopped": res.stopped,
-        "rule": "validated: meets the targets on every validation member, then lowest mean J"
-        if validation is not None
-        else "lowest objective",
+        "rule": (
+            "validated: meets the targets on every validation member, then lowest mean J"
+            + (" + w_comfort a_w + w_tyre tyre load RMS ratio" if settings.comfort_active else "")
+            if validation is not None
+            else "lowest objective"
+        ),
         "targets": {"rise_time_s": rise_t, "overshoot_pct": over_t},
     }
 
     with AtomicDir(args.out) as tmp:
         write_toml(os.path.join(tmp, "tuned.toml"), tuned)
-        _write_history(os.path.join(tmp, "history.csv"), res.history, param)
+        _write_history(os.path.join(tmp, "history.csv"), res.history, param, sky=t["sky"])
         with open(os.path.join(tmp, "metrics.json"), "w") as f:
             json.dump({"before": before, "after": after, "selection": selection}, f, indent=2)
         fig_dir = os.path.join(tmp, "figures")
@@ -354,7 +376,8 @@ def run(args) -> int:
     for label, d in (("before", before), ("after", after)):
         line = (
             f"[avss tune] {label:>6s}: poles {_poles_text(d['poles'])} prefilter {d['prefilter_pole']:.4g}  "
-            f"tuning J worst {d['tuning']['J_worst']:.4g} "
+            + (f"sky {d['sky']:.4g} s  " if "sky" in d else "")
+            + f"tuning J worst {d['tuning']['J_worst']:.4g} "
             f"rise worst {_fmt(d['tuning']['rise_time_s_worst'])} s "
             f"overshoot worst {_fmt(d['tuning']['overshoot_pct_worst'])} %"
         )
@@ -384,7 +407,7 @@ def _poles_text(poles) -> str:
     )
 
 
-def _write_history(path, history, param):
+def _write_history(path, history, param, sky=False):
     import jax.numpy as jnp
 
     keys = [k for k in history[0] if k != "theta"]
@@ -392,11 +415,11 @@ def _write_history(path, history, param):
     n_extra = len(history[0]["theta"]) - param.n_params
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        extra = ["prefilter_pole"] if n_extra else []
+        extra = (["prefilter_pole"] if n_extra > int(sky) else []) + (["sky"] if sky else [])
         w.writerow(keys + [f"pole{i}_re" for i in range(n)] + [f"pole{i}_im" for i in range(n)] + extra)
         for row in history:
             re, im = param.poles(jnp.asarray(row["theta"][: param.n_params]))
-            pf = [math.exp(row["theta"][-1])] if n_extra else []
+            pf = [math.exp(v) for v in row["theta"][param.n_params :]] if n_extra else []
             w.writerow([row[k] for k in keys] + [float(v) for v in re] + [float(v) for v in im] + pf)
 
 

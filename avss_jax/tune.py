@@ -8,6 +8,7 @@ scenario) and returns one scalar per scenario:
                     + w_guard * (fraction of samples with the g floor active)
                     + w_saturation * (fraction of samples with u saturated)
                     + w_travel * mean sp(|y| / travel_limit - 1)
+                    + w_comfort * a_w + w_tyre * RMS(|kt (x2 - w)| / ((ms + mu) g))
 
 with `sp(x) = softplus(beta x) / beta` (a smooth hinge: zero well inside the requirement, slope 1
 outside). The pieces are smooth surrogates of the hard metrics of `avss_jax.metrics`, measured on
@@ -55,11 +56,14 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from .comfort import weighted_rms
 from .controllers.fbl import FBL, lie_derivatives
+from .controllers.fbl_sky import SkyFBL, sky_lie_derivatives
 from .ensemble import perturb
 from .experiment import evaluate
 from .metrics import MetricSettings, compute_metrics, performance_index, step_metrics
 from .params import PlantParams
+from .plant import outputs
 from .poles import PoleParam
 from .reference import Prefilter, StepSequence
 from .roads import AbstractRoad, Bump
@@ -85,6 +89,13 @@ class TuneSettings(eqx.Module):
       floor, `2.2 / rise_max` = 22 rad/s, started the descent where the post-bump loss is
       chaotic, and Adam drifted to -2 rad/s (issue 11).
     - `w_rise`, `w_overshoot`, `w_guard`, `w_saturation`, `w_travel`: penalty weights (J is 1).
+    - `w_comfort`, `w_tyre` (issue 17): weights of ride comfort, the ISO 2631-1 Wk-weighted RMS
+      body acceleration `a_w` in m/s^2 (`avss_jax.comfort.weighted_rms`: a 4-biquad scan, cheap
+      next to the closed loop under forward mode), and of road holding, the RMS dynamic tyre load
+      over the static load, both on the objective's smoothed plant. With either > 0 the validated
+      selection ranks feasible iterates by mean `J + w_comfort a_w + w_tyre tyre` on the exact
+      plant instead of mean J. Both 0 (the default) leave the objective, its compiled program and
+      the selection exactly as without them.
     - `beta`: sharpness of the smooth hinges (a transition ~ `1/beta` wide, relative).
     - `kappa_rise`: width of the soft crossing, as a fraction of the step.
     - `kappa_overshoot`: temperature of the soft maximum, as a fraction of the step.
@@ -116,6 +127,8 @@ class TuneSettings(eqx.Module):
     w_guard: float = 0.1
     w_saturation: float = 0.1
     w_travel: float = 10.0
+    w_comfort: float = 0.0
+    w_tyre: float = 0.0
     beta: float = 20.0
     kappa_rise: float = 0.02
     kappa_overshoot: float = 5e-4
@@ -128,6 +141,12 @@ class TuneSettings(eqx.Module):
     segment: int = eqx.field(static=True, default=0)
     rise_target: float = 0.0
     overshoot_target: float = 0.0
+
+    @property
+    def comfort_active(self) -> bool:
+        """Whether the comfort or tyre-load term is in the objective (decided at trace time: the
+        settings are static under `_step`'s `filter_jit`)."""
+        return any(not (isinstance(w, (int, float)) and w == 0) for w in (self.w_comfort, self.w_tyre))
 
     def targets(self, ms: MetricSettings):
         """`(rise, overshoot)` aimed at: the targets, or the requirements where a target is 0."""
@@ -217,12 +236,13 @@ class Problem(eqx.Module):
     - `plants`, `roads`: the scenarios, batched along a leading axis (`make_scenarios`);
     - `reference`, `sim`, `metrics`: as in `avss run`;
     - `tune_prefilter`: `theta` has one more entry, the log of the prefilter pole (rad/s);
+    - `tune_sky`: `theta` has one more entry (the last), the log of a `SkyFBL`'s `sky` gain (s);
     - `n_members`: the scenarios are `n_members` consecutive jittered copies of each tuning
       scenario (`jitter`); the objective averages over each scenario's members first.
     """
 
     param: PoleParam
-    controller: FBL
+    controller: FBL | SkyFBL
     plants: PlantParams
     roads: AbstractRoad
     reference: StepSequence
@@ -230,23 +250,34 @@ class Problem(eqx.Module):
     metrics: MetricSettings
     tune_prefilter: bool = eqx.field(static=True, default=False)
     n_members: int = eqx.field(static=True, default=1)
+    tune_sky: bool = eqx.field(static=True, default=False)
+
+    def __check_init__(self):
+        if self.tune_sky and not isinstance(self.controller, SkyFBL):
+            raise ValueError("tune_sky needs a SkyFBL controller (kind fbl_sky)")
 
     @property
     def n_params(self) -> int:
-        return self.param.n_params + int(self.tune_prefilter)
+        return self.param.n_params + int(self.tune_prefilter) + int(self.tune_sky)
 
     def theta0(self, poles) -> np.ndarray:
-        """`theta` of the controller's prefilter pole (if tuned) and `poles`."""
+        """`theta` of `poles`, the controller's prefilter pole (if tuned) and its sky gain (if
+        tuned; it must be > 0)."""
         th = list(np.asarray(self.param.from_poles(poles)))
         if self.tune_prefilter:
             th.append(math.log(float(self.controller.prefilter.pole)))
+        if self.tune_sky:
+            th.append(math.log(float(self.controller.sky)))
         return np.asarray(th)
 
-    def controller_at(self, theta) -> FBL:
-        """The controller with the poles (and prefilter pole) of `theta`."""
+    def controller_at(self, theta) -> FBL | SkyFBL:
+        """The controller with the poles (and prefilter pole, sky gain) of `theta`."""
         ctrl = with_poles(self.controller, self.param, theta[: self.param.n_params])
         if self.tune_prefilter:
-            ctrl = eqx.tree_at(lambda c: c.prefilter, ctrl, Prefilter(jnp.exp(theta[-1])))
+            i = -2 if self.tune_sky else -1
+            ctrl = eqx.tree_at(lambda c: c.prefilter, ctrl, Prefilter(jnp.exp(theta[i])))
+        if self.tune_sky:
+            ctrl = eqx.tree_at(lambda c: c.sky, ctrl, jnp.exp(theta[-1]))
         return ctrl
 
     @property
@@ -254,7 +285,7 @@ class Problem(eqx.Module):
         return int(jnp.shape(self.plants.ms)[0])
 
 
-def with_poles(controller: FBL, param: PoleParam, theta) -> FBL:
+def with_poles(controller: FBL | SkyFBL, param: PoleParam, theta) -> FBL | SkyFBL:
     re, im = param.poles(theta)
     return eqx.tree_at(lambda c: (c.poles_re, c.poles_im), controller, (re, im))
 
@@ -275,8 +306,12 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
     rise_t, over_t = settings.targets(ms)
     p_rise = jnp.sum(jnp.where(valid, _hinge(rise / rise_t - 1.0, b), 0.0))
     p_over = jnp.sum(jnp.where(valid, _hinge(over / over_t - 1.0, b), 0.0))
-    _, g = jax.vmap(lambda x: lie_derivatives(x, ctrl.model))(sol.x)
-    _, g0 = lie_derivatives(jnp.zeros(6), ctrl.model)
+    if isinstance(ctrl, SkyFBL):  # the same Lg Lf^3 h as the travel's, computed as the loop does
+        _, g = jax.vmap(lambda x: sky_lie_derivatives(x, ctrl.model, ctrl.sky))(sol.x)
+        _, g0 = sky_lie_derivatives(jnp.zeros(6), ctrl.model, ctrl.sky)
+    else:
+        _, g = jax.vmap(lambda x: lie_derivatives(x, ctrl.model))(sol.x)
+        _, g0 = lie_derivatives(jnp.zeros(6), ctrl.model)
     kg = settings.kappa_guard
     p_guard = jnp.mean(jax.nn.sigmoid((ctrl.g_floor - jnp.abs(g / g0)) / kg))
     p_sat = jnp.mean(jax.nn.sigmoid((jnp.abs(sol.u) / ctrl.u_max - math.tanh(1.0)) / kg))
@@ -300,6 +335,13 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
         + settings.w_saturation * p_sat
         + settings.w_travel * p_travel
     )
+    extra = {}
+    if settings.comfort_active:  # issue 17; absent at weight 0, so that program stays the same
+        out = outputs(sol.x, sol.w, sp)
+        p_comfort = weighted_rms(out["body_acc"], sim.Ts)
+        p_tyre = jnp.sqrt(jnp.mean(out["tyre_load_ratio"] ** 2))
+        L = L + settings.w_comfort * p_comfort + settings.w_tyre * p_tyre
+        extra = {"p_comfort": p_comfort, "p_tyre": p_tyre}
     L = jnp.where(jnp.isfinite(L), L, 1e3)  # a diverged run is a bad run, not a NaN gradient
     parts = {
         "J": J,
@@ -312,6 +354,7 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
         "p_guard": p_guard,
         "p_saturation": p_sat,
         "p_travel": p_travel,
+        **extra,
     }
     return L, parts
 
@@ -469,7 +512,7 @@ def validate(problem: Problem, theta, validation: Validation, settings: TuneSett
     over = np.nan_to_num(np.asarray(m["overshoot_pct"], dtype=float), nan=np.inf)
     ok = np.asarray(m["status"]) == 0
     J = np.asarray(m["J"], dtype=float)
-    return {
+    out = {
         "feasible": bool(np.all(ok & (rise <= rise_t + 1e-12) & (over <= over_t))),
         "J_mean": float(np.mean(J)),
         "J_max": float(np.max(J)),
@@ -478,13 +521,23 @@ def validate(problem: Problem, theta, validation: Validation, settings: TuneSett
         "n_meet": int(np.sum(np.asarray(m["meets_requirements"]))),
         "n": int(J.shape[0]),
     }
+    if settings.comfort_active:  # issue 17: the selection ranks by the weighted sum (`_score`)
+        aw = float(np.mean(np.asarray(m["body_acc_wk_rms"], dtype=float)))
+        tyre = float(np.mean(np.asarray(m["tyre_load_rms_ratio"], dtype=float)))
+        out.update(
+            body_acc_wk_rms_mean=aw,
+            tyre_load_rms_ratio_mean=tyre,
+            score=out["J_mean"] + float(settings.w_comfort) * aw + float(settings.w_tyre) * tyre,
+        )
+    return out
 
 
 def _score(v: dict, rise_t: float, over_t: float) -> tuple:
-    """Selection order: feasible before infeasible; then lowest mean J (feasible) or lowest worst
-    violation of the targets (infeasible)."""
+    """Selection order: feasible before infeasible; then lowest mean J (feasible; with comfort
+    weights, the weighted `score` of `validate`) or lowest worst violation of the targets
+    (infeasible)."""
     if v["feasible"]:
-        return (0, v["J_mean"])
+        return (0, v.get("score", v["J_mean"]))
     return (1, max(v["rise_max"] / rise_t, v["overshoot_max"] / over_t))
 
 
