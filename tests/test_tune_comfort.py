@@ -10,6 +10,7 @@ import json
 import os
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -97,11 +98,16 @@ def test_comfort_terms_are_the_weighted_metrics_and_gradients_match_fd():
     assert prob.n_params == 5 and float(jnp.exp(theta[-1])) == pytest.approx(0.0285, rel=1e-12)
     on = TuneSettings(w_comfort=0.3, w_tyre=2.0)
     f_on = eqx.filter_jit(lambda th, p: objective(th, p, on))
-    f_off = eqx.filter_jit(lambda th, p: objective(th, p, TuneSettings()))
-    (l_on, parts), (l_off, parts_off) = f_on(theta, prob), f_off(theta, prob)
-    assert "p_comfort" not in parts_off and "p_tyre" not in parts_off  # weight 0: not in the program
+    l_on, parts = f_on(theta, prob)
+    # weight 0 (the default): the terms are not in the program (traced only, not compiled)
+    _, parts_off = jax.eval_shape(lambda th: objective(th, prob, TuneSettings()), theta)
+    assert "p_comfort" not in parts_off and "p_tyre" not in parts_off
     c, t = float(parts["p_comfort"][0]), float(parts["p_tyre"][0])
-    np.testing.assert_allclose(float(l_on) - float(l_off), 0.3 * c + 2.0 * t, rtol=1e-9)
+    rest = sum(
+        getattr(on, f"w_{k}") * float(parts[f"p_{k}"][0])
+        for k in ("model", "speed", "rise", "guard", "saturation", "travel")
+    ) + on.w_overshoot * float(parts["p_overshoot"][0])
+    np.testing.assert_allclose(float(l_on), float(parts["J"][0]) + rest + 0.3 * c + 2.0 * t, rtol=1e-9)
     # the terms are the comfort metrics of the objective's own run (smoothed plant, soft guards)
     import dataclasses
 
