@@ -11,6 +11,8 @@ import jax as _jax  # noqa: E402
 _jax.config.update("jax_enable_x64", True)
 
 from . import plant as plant  # noqa: E402
+from .batch_loop import batch_metrics as batch_metrics  # noqa: E402
+from .batch_loop import loop_metrics as loop_metrics  # noqa: E402
 from .controllers import AbstractController as AbstractController  # noqa: E402
 from .controllers import Measurement as Measurement  # noqa: E402
 from .controllers import OpenLoop as OpenLoop  # noqa: E402
