@@ -419,6 +419,10 @@ def plan_sweep(cfg: dict, chunk_size: int | None = None) -> SweepPlan:
                 changed = []
                 for i, ((path, new), old) in enumerate(zip(fl, leaves[n])):
                     a, b = np.asarray(new), np.asarray(old)
+                    if a.dtype == object or b.dtype == object:  # a function leaf (an MLP's activation)
+                        if new is old or new == old:
+                            continue
+                        raise ConfigError(f"{where}: not sweepable: it changes a static setting of {n}")
                     if a.shape == b.shape and np.array_equal(a, b, equal_nan=True):
                         continue
                     if a.shape != () or float(a) != float(v) or float(b) != float(base_row[j]):
@@ -485,7 +489,13 @@ def _scalar_mask(leaves) -> tuple[bool, ...]:
 _COMPILED: dict = {}
 
 
-def _batched(treedef, mask: tuple[bool, ...], mesh: Mesh):
+def _static_leaves(leaves) -> tuple:
+    """`(index, leaf)` of the leaves that are not arrays (an MLP's activation function): they are
+    part of the program, not of its inputs."""
+    return tuple((i, x) for i, x in enumerate(leaves) if np.asarray(x).dtype == object)
+
+
+def _batched(treedef, mask: tuple[bool, ...], mesh: Mesh, statics: tuple = ()):
     """`jit(filter_vmap(evaluate))` over one chunk, sharded over `mesh`.
 
     Every scalar float leaf of the `evaluate` arguments is a column of the batch (shape
@@ -494,12 +504,16 @@ def _batched(treedef, mask: tuple[bool, ...], mesh: Mesh):
     mesh), not on which keys are swept: sweeps of different keys with the same controllers share
     it (cached here, per process).
     """
-    key = (treedef, mask, mesh.devices.shape, tuple(d.id for d in mesh.devices.flat))
+    key = (treedef, mask, statics, mesh.devices.shape, tuple(d.id for d in mesh.devices.flat))
     if key not in _COMPILED:
+        fixed = dict(statics)
 
         def one(scalars, others):
             it_s, it_o = iter(range(scalars.shape[0])), iter(others)
-            leaves = [scalars[next(it_s)] if m else next(it_o) for m in mask]
+            leaves = [
+                fixed[i] if i in fixed else scalars[next(it_s)] if m else next(it_o)
+                for i, m in enumerate(mask)
+            ]
             _, metrics = evaluate(*jax.tree_util.tree_unflatten(treedef, leaves))
             return metrics
 
@@ -553,11 +567,17 @@ class ChunkRunner:
         for n in plan.controllers:
             leaves = plan.leaves[n]
             mask = _scalar_mask(leaves)
-            self.fns[n] = _batched(plan.treedefs[n], mask, self.mesh)
+            statics = _static_leaves(leaves)
+            self.fns[n] = _batched(plan.treedefs[n], mask, self.mesh, statics)
             self.base[n] = np.array([float(x) for x, m in zip(leaves, mask) if m], dtype=np.float64)
             col = np.cumsum(mask) - 1  # leaf index -> column index
             self.columns[n] = [np.array([col[i] for i in idx], dtype=int) for idx in plan.slots[n]]
-            self.others[n] = [_global(np.asarray(x), rep) for x, m in zip(leaves, mask) if not m]
+            fixed = {i for i, _ in statics}
+            self.others[n] = [
+                _global(np.asarray(x), rep)
+                for i, (x, m) in enumerate(zip(leaves, mask))
+                if not m and i not in fixed
+            ]
 
     def __call__(self, values: np.ndarray) -> dict[str, dict[str, jax.Array]]:
         values = np.asarray(values, dtype=np.float64)

@@ -375,15 +375,18 @@ def test_shipped_configs_smoke(name, n, sets, tmp_path):
     """Each shipped sweep config, on a 50 ms horizon: it plans, runs, and writes the table,
     summary and figures; without [sweep] it is a valid `avss run` config too."""
     path = os.path.join(ROOT, "configs", f"{name}.toml")
-    full = S.plan_sweep(cli.read_config(path))
+    cfg = cli.read_config(path)
+    full = S.plan_sweep(cfg)
     assert full.n_scenarios == {"sweep_random": 1024}.get(name, n)
+    names = {c["name"] for c in cfg["controllers"]}
+    assert {"pid", "fbl"} <= names
     out = tmp_path / "out"
     # one chunk shape and horizon for all three, so they share one compiled program
     args = ["sweep", path, "--out", str(out), "--set", "sim.t_final=0.05", "--chunk-size", "8", *sets]
     assert cli.main(args) == 0
     rows = read_csv(out / "sweep.csv")
-    assert len(rows) == 2 * n and {r["controller"] for r in rows} == {"pid", "fbl"}
-    assert set(json.loads((out / "summary.json").read_text())["controllers"]) == {"pid", "fbl"}
+    assert len(rows) == len(names) * n and {r["controller"] for r in rows} == names
+    assert set(json.loads((out / "summary.json").read_text())["controllers"]) == names
     figs = sorted(os.listdir(out / "figures"))
     assert "distributions.png" in figs and "side_by_side.png" in figs
     assert ("heatmap_J.png" in figs) == (name != "sweep_mass")
