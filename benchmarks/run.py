@@ -29,6 +29,7 @@ MODULES = [
     "bench_lm",
     "bench_compile",
     "bench_startup",
+    "bench_npc",
 ]
 OWN = {"bench_trajectory", "bench_batch", "bench_compile"}
 

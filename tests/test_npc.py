@@ -40,12 +40,12 @@ def _replay_states(ctrl, y, r, ks):
     """The controller state before sample k for each k in ks, by replaying the measured travel
     and the reference (the NPC state depends on these only, so this is the closed loop's state)."""
 
-    def body(state, yr):
-        m = Measurement(y=yr[0], x=jnp.zeros(6), w=jnp.zeros(()))
-        return ctrl.step(state, 0.0, m, yr[1])[1], state
+    def body(state, kyr):
+        m = Measurement(y=kyr[1], x=jnp.zeros(6), w=jnp.zeros(()))
+        return ctrl.step(state, kyr[0] * 1e-3, m, kyr[2])[1], state
 
     n = max(ks) + 1
-    _, states = jax.jit(lambda y, r: jax.lax.scan(body, ctrl.init(PLANT, 1e-3), (y, r)))(
+    _, states = jax.jit(lambda y, r: jax.lax.scan(body, ctrl.init(PLANT, 1e-3), (jnp.arange(n), y, r)))(
         jnp.asarray(y[:n]), jnp.asarray(r[:n])
     )
     return {k: jax.tree.map(lambda a: a[k], states) for k in ks}

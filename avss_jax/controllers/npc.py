@@ -235,13 +235,18 @@ class NPC(AbstractController):
         return self.u_max * v, c, n_rej
 
     def step(self, state, t, measurement, reference):
-        due = state["k"] % self.hold == 0
+        # The sample index from `t` (the simulator's scan input, never batched by a sweep) rather
+        # than from the carried counter (batched under vmap with the rest of the state): the
+        # `cond` then stays a branch under vmap and the solve runs at model instants only, not a
+        # `select` that solves at every sample (measured 20x the cost of a batch).
+        n = jnp.round(jnp.asarray(t) * self.hold / self.T_model).astype(int)
+        due = n % self.hold == 0
 
         def fresh(_):
             y = measurement.y
             if self.offset_correction:
                 dhat = y - one_step(self.model, state["y_hist"], state["u_hist"])
-                dhat = jnp.where(state["k"] == 0, 0.0, dhat)
+                dhat = jnp.where(n == 0, 0.0, dhat)
             else:
                 dhat = jnp.zeros(())
             y_hist = jnp.concatenate([y[None], state["y_hist"][:-1]])
