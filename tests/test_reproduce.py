@@ -4,6 +4,9 @@ headline claims hold from perturbed starts (slow: the full 5 s runs, about 8 min
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 
 import pytest
 
@@ -12,8 +15,12 @@ from experiments import reproduce
 
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
+    """The reproduce command, run once, in a fresh process (as a user runs it; it compiles some
+    hundred large programs, which this test process need not hold)."""
     out = tmp_path_factory.mktemp("reproduce")
-    blocks = reproduce.run(str(out))
+    root = os.path.dirname(reproduce.README)
+    subprocess.run([sys.executable, "-m", "experiments.reproduce", "--out", str(out)], cwd=root, check=True)
+    blocks = {n: (out / f"{n}.md").read_text()[:-1] for n in reproduce.SECTIONS}
     with open(out / "results.json") as f:
         return out, blocks, json.load(f)
 
