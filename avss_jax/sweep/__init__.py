@@ -88,9 +88,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from .config import CONTROLLER_SCHEMAS, ROAD_SCHEMAS, SCHEMA, ConfigError, apply_set, build, resolve
-from .experiment import evaluate
-from .simulate import STATUS_NAMES
+from ..config import CONTROLLER_SCHEMAS, ROAD_SCHEMAS, SCHEMA, ConfigError, apply_set, build, resolve
+from ..experiment import evaluate
+from ..simulate import STATUS_NAMES
 
 FORMAT_VERSION = 1
 DEFAULT_CHUNK_SIZE = 256
