@@ -41,9 +41,25 @@ def markdown() -> str:
         "|---" * (len(COLS) + 6) + "|",
     ]
     budget = ""
+    best = []  # per road: the active entry with the lowest a_w ratio, the lowest peak tyre load
+    fsky = {}
     for label, path in CONFIGS:
         scen, res = run(path)
         base = res["passive"][1]
+        active = {n: ratios_to_passive(m, base) for n, (_, m) in res.items() if n != "passive"}
+        n_aw = min(active, key=lambda n: float(active[n]["body_acc_wk_rms"]))
+        n_pk = min(active, key=lambda n: res[n][1]["tyre_load_ratio_peak"])
+        best.append(
+            f"{label}: lowest a_w {float(active[n_aw]['body_acc_wk_rms']):.2g}x passive's ({n_aw}"
+            f"{', which fails' if res[n_aw][1]['status'] != 0 else ''}), lowest peak tyre load "
+            f"{res[n_pk][1]['tyre_load_ratio_peak']:.2g}x static ({n_pk}; passive "
+            f"{base['tyre_load_ratio_peak']:.2g}x)"
+        )
+        if "fbl_sky" in res and "fbl_fast" in res and "bump" in label:
+            fsky = {
+                n: (res[n][1]["time_off_ground_s"], float(active[n]["body_acc_wk_rms"]))
+                for n in ("fbl_fast", "fbl_sky")
+            }
         for name, (_, m) in res.items():
             r = ratios_to_passive(m, base)
             status = "ok" if m["status"] == 0 else "failed (partial)"
@@ -70,7 +86,14 @@ def markdown() -> str:
                 f"{float(p.alpha * p.A**2) / 1e6:.3g} MN/m "
                 f"in parallel with the {float(p.ks_lin) / 1e3:.3g} kN/m suspension spring.\n"
             )
-    return "\n".join(lines) + "\n" + budget
+    summary = "\nActive entries against passive, " + "; ".join(best) + "."
+    if fsky:
+        (t0, a0), (t1, a1) = fsky["fbl_fast"], fsky["fbl_sky"]
+        summary += (
+            f" On the bump `fbl_sky` against `fbl_fast`: time off the ground {t0:.3g} s → {t1:.2g} s, "
+            f"a_w {a0:.3g}x → {a1:.2g}x passive's."
+        )
+    return "\n".join(lines) + "\n" + summary + "\n" + budget
 
 
 if __name__ == "__main__":

@@ -47,11 +47,46 @@ import sys
 
 import numpy as np
 
-from avss_jax import cli
 
-SECTIONS = ("model", "zn", "identify", "tune", "starts", "paper", "tail", "accuracy", "sweep", "comfort")
+class _Cli:
+    """`avss_jax.cli`, imported on first use: the sections rendered from committed files
+    (`FILE_SECTIONS`) and the README helpers need neither JAX nor the package."""
+
+    def __getattr__(self, name):
+        from avss_jax import cli as _cli
+
+        return getattr(_cli, name)
+
+
+cli = _Cli()
+
+SECTIONS = (
+    "model",
+    "zeros",
+    "zn",
+    "identify",
+    "tune",
+    "starts",
+    "paper",
+    "nnfbl",
+    "nncontrol",
+    "tail",
+    "accuracy",
+    "sweep",
+    "comfort",
+    "roadclass",
+    "skytune",
+    "bode",
+    "perf",
+    "sweepbench",
+)
+# rendered from committed files only (machine-dependent timings, not re-measured): cheap
+FILE_SECTIONS = ("perf", "sweepbench")
 README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
-CONFIGS = os.path.join(os.path.dirname(README), "configs")
+ROOT = os.path.dirname(README)
+CONFIGS = os.path.join(ROOT, "configs")
+BENCH_RESULTS = os.path.join(ROOT, "benchmarks", "results.json")
+BENCH_SWEEP = os.path.join(ROOT, "benchmarks", "sweep_full.json")
 
 
 def _g(v, digits: int = 3) -> str:
@@ -122,8 +157,106 @@ def section_model(out: str, results: dict) -> str:
             f"| eigenvalues, consistent sign (rad/s; pairs ±) | {', '.join(fmt(e) for e in shown)} |",
             "| open loop (u = 0, valve closed) under the eq (5) bump: peak travel "
             f"| {1e3 * y[k]:.3g} mm at t = {d['t'][k]:.3f} s |",
+            *_valve_open_rows(results),
         ]
     )
+
+
+ZERO_TS = (1e-3, 2e-3, 5e-3, 10e-3, 20e-3)
+
+
+def section_zeros(out: str, results: dict) -> str:
+    """The zeros from the spool command `u` to the travel of the linearised plant (linear spring
+    and damper, consistent sign): in continuous time (the zero dynamics of FBL on travel) and
+    discretised with zero-order hold at the model sample times an NNIOL model could use."""
+    import warnings
+
+    from scipy.signal import cont2discrete, ss2zpk
+
+    from avss_jax.params import PlantParams
+    from avss_jax.plant import linearise
+
+    p = PlantParams(bs_nl=0.0, bs_sym=0.0)
+    A = np.asarray(linearise(p))
+    B = np.zeros((6, 1))
+    B[5, 0] = float(p.Kv) / float(p.tau)
+    C = np.array([[-1.0, 1.0, 0.0, 0.0, 0.0, 0.0]])  # y = x2 - x1
+    D = np.zeros((1, 1))
+
+    def zpk(*sys):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # BadCoefficients: the ZOH numerator's tiny leading terms
+            z, pl, _ = ss2zpk(*sys)
+        return z[np.isfinite(z)], pl
+
+    def fmt(zs, digits=3):
+        out = []
+        for e in sorted(zs, key=lambda e: (-abs(e), e.real, -e.imag)):
+            if abs(e.imag) < 1e-9:
+                out.append(f"{e.real:.{digits}g}")
+            elif e.imag > 0 and abs(e.real) < 1e-9 * abs(e):
+                out.append(f"± {e.imag:.{digits}g}j")
+            elif e.imag > 0:
+                out.append(f"{e.real:.{digits}g} ± {e.imag:.{digits}g}j")
+        return ", ".join(out)
+
+    zc, _ = zpk(A, B, C, D)
+    zc = zc[np.abs(zc) < 1e4]  # relative degree 4: 2 finite zeros; the rest are numerical infinities
+    bounce = max(zc, key=lambda e: e.imag)
+    wn = abs(bounce)
+    lines = [
+        "| model | zeros of u → travel | largest abs(zero) |",
+        "|---|---|---|",
+        f"| continuous (the zero dynamics, rad/s) | {fmt(zc, 4)} | |",
+    ]
+    res = {"continuous": [[float(e.real), float(e.imag)] for e in zc]}
+    for Ts in ZERO_TS:
+        Ad, Bd, Cd, Dd, _ = cont2discrete((A, B, C, D), Ts, "zoh")
+        z, pl = zpk(Ad, Bd, Cd, Dd)
+        res[f"{Ts:g}"] = [[float(e.real), float(e.imag)] for e in z]
+        lines.append(f"| ZOH, Ts = {1e3 * Ts:g} ms | {fmt(z, 3)} | {np.max(np.abs(z)):.3f} |")
+    lines += [
+        "",
+        f"The continuous pair is the whole car bouncing on the tyre: {wn / (2 * np.pi):.2g} Hz "
+        f"({wn:.4g} rad/s; sqrt(kt / (ms + mu)) = {np.sqrt(float(p.kt) / float(p.ms + p.mu)):.4g} rad/s), "
+        + (
+            f"damping ratio {-bounce.real / wn:.2g}."
+            if abs(bounce.real) >= 1e-6 * wn
+            else "undamped (damping ratio below 1e-6 in magnitude)."
+        ),
+    ]
+    results["zeros"] = res
+    return "\n".join(lines)
+
+
+def _valve_open_rows(results: dict) -> list[str]:
+    """10-90 % times of a travel change with the valve held fully open from rest on a flat road
+    (SciPy DOP853 on the NumPy plant `_rhs`, Table 1, `configs/open_loop.toml`'s valve): the
+    fastest step any controller of this actuator can track."""
+    from scipy.integrate import solve_ivp
+
+    cfg = cli.read_config(os.path.join(CONFIGS, "open_loop.toml"))
+    p, road = cfg["plant"], dict(cfg["road"], a=0.0)
+    t = np.arange(0.0, 1.0, 1e-5)
+    rows, res = [], {}
+    for d in (0.02, 0.04):
+        cells = []
+        for sign in (1, -1):  # y up: u = -u_max (a positive u extends the strut, MODEL-NOTES 3)
+            f = _rhs(p, road, -sign * p["u_max"])
+            sol = solve_ivp(
+                f, (0.0, 1.0), np.zeros(6), method="DOP853", rtol=1e-10, atol=1e-14, dense_output=True
+            )
+            x = sol.sol(t)
+            y = sign * (x[1] - x[0])
+            rise = float(t[np.argmax(y >= 0.9 * d)] - t[np.argmax(y >= 0.1 * d)])
+            res[f"{'+' if sign > 0 else '-'}{d:g}"] = rise
+            cells.append(f"{'+' if sign > 0 else '-'}{100 * d:g} cm: {rise:.3g} s")
+        rows.append(
+            f"| valve held fully open from rest (flat road): 10-90 % of a {100 * d:g} cm travel change "
+            f"| {', '.join(cells)} |"
+        )
+    results["valve_open_rise_s"] = res
+    return rows
 
 
 def section_zn(out: str, results: dict) -> str:
@@ -265,6 +398,28 @@ def section_tail(out: str, results: dict) -> str:
             f"| {name} | {e['n_meet']} | {_g(r['min'])}-{_g(r['max'])} | {_g(o['median'])}, {_g(o['max'])} |"
         )
     results["tail"] = tail
+    from avss_jax.experiment import evaluate_jit
+    from avss_jax.plant import travel
+
+    chaos = {}
+    ms = float(cli.read_config(os.path.join(CONFIGS, "paper.toml"), sets)["plant"]["ms"])
+    for name in ("fbl_tuned", "fbl_fast"):
+        ys = []
+        for rel in (0.0, 1e-14):
+            cfg = cli.read_config(
+                os.path.join(CONFIGS, "paper.toml"), sets + [f"plant.ms={ms * (1 + rel)!r}"]
+            )
+            sc = build(cfg)
+            sol, _ = evaluate_jit(sc.plant, sc.road, sc.controllers[name], sc.reference, sc.sim, sc.metrics)
+            ys.append(np.asarray(travel(sol.x)))
+        chaos[name] = float(np.max(np.abs(ys[1] - ys[0])))
+    results["chaos_dy_m"] = chaos
+    lines += [
+        "",
+        f"Chaos: `plant.ms` ({ms:g} kg) moved by 1e-14 relative moves the travel by up to "
+        + ", ".join(f"{1e3 * v:.2g} mm ({n})" for n, v in chaos.items())
+        + ".",
+    ]
     return "\n".join(lines)
 
 
@@ -285,7 +440,18 @@ def section_paper(out: str, results: dict) -> str:
     with open(os.path.join(d, "metrics.json")) as f:
         results["paper"] = json.load(f)
     body = table.split("\n", 2)[2].strip()  # drop the title line
-    return body
+    m = results["paper"]
+    Ts = _paper_Ts()
+    failed = [f"{n} {r['status']} at {r['k_fail'] * Ts:.2f} s" for n, r in m.items() if r["status"] != "ok"]
+    sat = [f"{n} {r['n_saturated']:.0f} of {r['k_fail']}" for n, r in m.items()]
+    return (
+        body
+        + "\nNominal runs: "
+        + ("failed: " + ", ".join(failed) + "; " if failed else "")
+        + "samples with u saturated, of those before any failure: "
+        + ", ".join(sat)
+        + "."
+    )
 
 
 def _rhs(p: dict, road: dict, u: float):
@@ -365,6 +531,21 @@ def section_accuracy(out: str, results: dict) -> str:
             cells.append(f"{e:.2e} m")
         lines.append(f"| {name} | {' | '.join(cells)} |")
     results["accuracy"] = acc
+    from avss_jax.experiment import evaluate_jit
+
+    cells, open_acc = [], {}
+    for n_sub in (1, 2):  # the passive plant (u = 0, valve closed) under the bump: configs/open_loop.toml
+        cfg = cli.read_config(os.path.join(CONFIGS, "open_loop.toml"), [f"sim.n_sub={n_sub}"])
+        scen = build(cfg)
+        name = next(iter(scen.controllers))
+        sol, _ = evaluate_jit(
+            scen.plant, scen.road, scen.controllers[name], scen.reference, scen.sim, scen.metrics
+        )
+        e = replay_error(cfg, np.asarray(sol.t), np.asarray(sol.x), np.asarray(sol.u))
+        open_acc[f"n_sub{n_sub}"] = e
+        cells.append(f"{e:.2e} m")
+    lines.append(f"| open loop (`configs/open_loop.toml`, u = 0) | {' | '.join(cells)} |")
+    results["accuracy_open_loop"] = open_acc
     return "\n".join(lines)
 
 
@@ -395,6 +576,26 @@ def section_sweep(out: str, results: dict) -> str:
             f"| {n} | {meets} of {n_scen} | {'' if beats is None else f'{beats} of {n_scen}'} | {med:.3g} |"
         )
     results["sweep_speed_height"] = counts
+    # by speed: meets / beats PID, per controller (the heights of each speed together)
+    speeds = sorted({float(r["road.V"]) for r in by[names[0]].values()}) if "road.V" in rows[0] else []
+    if speeds:
+        lines += [
+            "",
+            "By speed (of the bump heights at each speed): meets the requirements / beats PID on J",
+            "",
+            "| V [m/s] | " + " | ".join(names) + " |",
+            "|---" * (len(names) + 1) + "|",
+        ]
+        for V in speeds:
+            cells = []
+            for n in names:
+                rs = {k: r for k, r in by[n].items() if float(r["road.V"]) == V}
+                meets = sum(r["meets_requirements"] in ("True", "true", "1") for r in rs.values())
+                beats = (
+                    "" if pid is None or n == "pid" else f" / {sum(J(r) < J(pid[k]) for k, r in rs.items())}"
+                )
+                cells.append(f"{meets}{beats} of {len(rs)}")
+            lines.append(f"| {V:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -404,8 +605,375 @@ def section_comfort(out: str, results: dict) -> str:
     return comfort.markdown().strip()
 
 
+def _paper_metrics(out: str, results: dict) -> dict:
+    """The paper run's metrics.json: of this reproduce run, or run here (`--only nncontrol`)."""
+    if "paper" not in results:
+        path = os.path.join(out, "run_paper", "metrics.json")
+        if not os.path.exists(path):
+            section_paper(out, results)
+        else:
+            with open(path) as f:
+                results["paper"] = json.load(f)
+    return results["paper"]
+
+
+def _paper_Ts() -> float:
+    import tomllib
+
+    with open(os.path.join(CONFIGS, "paper.toml"), "rb") as f:
+        return float(tomllib.load(f).get("sim", {}).get("Ts", 1e-3))
+
+
+def section_nnfbl(out: str, results: dict) -> str:
+    """The paper run's NNFBL columns: the Table 3 model and the rich one."""
+    import tomllib
+
+    m = _paper_metrics(out, results)
+    with open(os.path.join(CONFIGS, "paper.toml"), "rb") as f:
+        ctrl = {c["name"]: c for c in tomllib.load(f)["controllers"]}
+    lines = ["| | J | rise | overshoot | status |", "|---|---|---|---|---|"]
+    for name, label in (("nnfbl", "Table 3 structure"), ("nnfbl_rich", "rich 20 ms model")):
+        r = m[name]
+        poles = ", ".join(f"{p:g}" for p in ctrl[name]["poles"])
+        J = f"{r['J']:.4g}"
+        if r.get("J_partial"):
+            J += f" (partial, to {r['k_fail'] * _paper_Ts():.2f} s)"
+        lines.append(
+            f"| `{name}` ({label}, poles {poles} rad/s) | {J} | {_g(r['rise_time_s'])} s "
+            f"| {_g(r['overshoot_pct'])} % | {r['status']} |"
+        )
+    return "\n".join(lines)
+
+
+def section_nncontrol(out: str, results: dict) -> str:
+    """Issue 12: the NN controllers of the paper run (its 8-member ensemble), a 32-member
+    ensemble of `npc` (seed 0), the Lie networks' held-out fit (`models/lie/model.json`) and where
+    `nnfbl_lie` fails."""
+    import jax.numpy as jnp
+
+    from avss_jax.config import build
+    from avss_jax.ensemble import evaluate_members, perturb, spread
+
+    m = _paper_metrics(out, results)
+    scen = build(cli.read_config(os.path.join(CONFIGS, "paper.toml"), ["ensemble.n=0"]))
+    plants, x0 = perturb(scen.plant, 32, 1e-9, seed=0)
+    mem = evaluate_members(
+        plants, jnp.asarray(x0), scen.road, scen.controllers["npc"], scen.reference, scen.sim, scen.metrics
+    )
+    e32 = spread(mem, bool(m["npc"]["meets_requirements"]))
+
+    def row(name, label, extra=""):
+        r = m[name]
+        e = r["ensemble"]
+        J = f"{r['J']:.4g}" + (" (partial)" if r.get("J_partial") else "")
+        rise = "n/a" if r["rise_time_s"] is None else f"{_g(r['rise_time_s'])} s"
+        ov = "n/a" if r["overshoot_pct"] is None else f"{r['overshoot_pct']:.3g} %"
+        return f"| {label} | {J} | {rise} | {ov} | {r['status']} | {e['n_meet']}/{e['n']}{extra} |"
+
+    fit = {}
+    with open(os.path.join(ROOT, "models", "lie", "model.json")) as f:
+        fit = json.load(f)["config"]["held_out_fit"]
+    lie = m["nnfbl_lie"]
+    Ts = _paper_Ts()
+    o32 = e32["overshoot_pct"]["max"]
+    lines = [
+        "| | J | rise | overshoot | status | ensemble: members meeting |",
+        "|---|---|---|---|---|---|",
+        row(
+            "npc",
+            "`npc` (NN predictive control, `models/rich`, 20 ms)",
+            f" ({e32['n_meet']}/{e32['n']} at seed 0; overshoot at most {_g(o32, 2)} %)",
+        ),
+        row("nnfbl_lie", "`nnfbl_lie` (NN-FBL of the continuous plant, `models/lie`)"),
+        row("pid", "`pid` (Table 2), for reference"),
+        row("fbl_tuned", "`fbl_tuned` (exact FBL, tuned poles), for reference"),
+        "",
+        f"`npc`'s J is {m['npc']['J'] / m['pid']['J']:.2f} of the Table 2 PID's. Lie networks on held-out "
+        f"states (`models/lie/model.json`): `Lg Lf^3 h` 1 - NRMSE = {100 * fit['g_fit']:.0f} %, median "
+        f"relative error {100 * fit['g_median_rel']:.2g} %; `Lf^4 h` 1 - NRMSE = {100 * fit['f_fit']:.0f} %. "
+        f"`nnfbl_lie` is saturated in {lie['n_saturated']:.0f} of the {lie['k_fail']} samples before its "
+        f"failure ({lie['status']} at {lie['k_fail'] * Ts:.2f} s).",
+    ]
+    results["nncontrol"] = {"npc_ensemble32": e32}
+    return "\n".join(lines)
+
+
+def section_roadclass(out: str, results: dict) -> str:
+    """`avss sweep configs/sweep_road_class.toml`: ISO 8608 classes A-D x 5 speeds, ratios to
+    passive of the runs with status ok (each paired with passive's run on the same scenario)."""
+    import csv
+
+    d = os.path.join(out, "sweep_road_class")
+    _main(["sweep", os.path.join(CONFIGS, "sweep_road_class.toml"), "--out", d, "--no-figures"])
+    with open(os.path.join(d, "sweep.csv"), newline="") as f:
+        rows = list(csv.DictReader(f))
+    names = list(dict.fromkeys(r["controller"] for r in rows))
+    by = {n: {r["scenario"]: r for r in rows if r["controller"] == n} for n in names}
+    base = by["passive"]
+    cls = {1.6e-5: "A", 6.4e-5: "B", 2.56e-4: "C", 1.024e-3: "D"}
+
+    def where(r):
+        g = float(r["road.Gd0"])
+        c = next((v for k, v in cls.items() if math.isclose(k, g, rel_tol=1e-6)), f"Gd0 {g:g}")
+        return f"{c}, {float(r['road.V']):g} m/s"
+
+    lines = [
+        f"| controller | runs ok (of {len(base)}) | a_w x passive: median (min..max) "
+        "| RMS tyre load x passive: median (min..max) | peak tyre load / static: median (max) "
+        "| beats passive on a_w |",
+        "|---|---|---|---|---|---|",
+    ]
+    fails, out_json = [], {}
+    for n in names:
+        ok = {k: r for k, r in by[n].items() if r["status"] == "ok"}
+        aw = np.array(
+            [float(r["body_acc_wk_rms"]) / float(base[k]["body_acc_wk_rms"]) for k, r in ok.items()]
+        )
+        tl = np.array(
+            [float(r["tyre_load_rms_ratio"]) / float(base[k]["tyre_load_rms_ratio"]) for k, r in ok.items()]
+        )
+        pk = np.array([float(r["tyre_load_ratio_peak"]) for r in ok.values()])
+        lines.append(
+            f"| {n} | {len(ok)} | {_g(np.median(aw))} ({_g(aw.min())}..{_g(aw.max())}) "
+            f"| {_g(np.median(tl))} ({_g(tl.min())}..{_g(tl.max())}) | {_g(np.median(pk))} ({_g(pk.max())}) "
+            f"| {int((aw < 1).sum())} of {len(ok)} |"
+        )
+        bad = [r for r in by[n].values() if r["status"] != "ok"]
+        if bad:
+            kinds = sorted({r["status"] for r in bad})
+            fails.append(f"{n}: {len(bad)} ({', '.join(kinds)}; {'; '.join(where(r) for r in bad)})")
+        out_json[n] = {
+            "n_ok": len(ok),
+            "aw_median": float(np.median(aw)),
+            "n_beats_passive_aw": int((aw < 1).sum()),
+        }
+    pa = sorted(base.values(), key=lambda r: float(r["body_acc_wk_rms"]))
+    lines += [
+        "",
+        "Runs that failed: " + ("; ".join(fails) if fails else "none") + ". Passive's a_w runs from "
+        f"{float(pa[0]['body_acc_wk_rms']):.2g} m/s^2 ({where(pa[0])}) to "
+        f"{float(pa[-1]['body_acc_wk_rms']):.2g} m/s^2 ({where(pa[-1])}).",
+    ]
+    results["roadclass"] = out_json
+    return "\n".join(lines)
+
+
+def section_skytune(out: str, results: dict) -> str:
+    """`avss tune configs/tune_fbl_sky.toml` (issue 17): the skyhook FBL tuned with comfort and
+    tyre-load terms on the eq (5) bump; before/after on the exact plant against passive (`avss run`
+    of its `tuned.toml`), the first iterate's loss terms, and both controllers on ISO 8608 C at
+    20 m/s (`avss run configs/sweep_road_class.toml` with the start's and the tuned settings)."""
+    import csv
+    import tomllib
+
+    cfg = os.path.join(CONFIGS, "tune_fbl_sky.toml")
+    d = os.path.join(out, "tune_sky")
+    _main(["tune", cfg, "--out", d, "--quiet"])
+    with open(os.path.join(d, "metrics.json")) as f:
+        m = json.load(f)
+    with open(cfg, "rb") as f:
+        tcfg = tomllib.load(f)["tune"]
+    run_d = os.path.join(out, "run_tune_sky")
+    _main(["run", os.path.join(d, "tuned.toml"), "--out", run_d, "--ensemble", "0"])
+    with open(os.path.join(run_d, "metrics.json")) as f:
+        pm = json.load(f)["passive"]
+    sel = m["selection"]
+    lines = [
+        "| fbl_sky | poles (rad/s) | sky [s] | J | rise [s] | overshoot [%] | a_w [m/s^2] (x passive) "
+        "| RMS tyre load / static (x passive) | peak tyre load / static | time off ground [s] "
+        "| validation runs meeting |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    sc = {}
+    for when, label in (
+        ("before", "before"),
+        ("after", f"after (iteration {sel['iteration']} of {sel['iterations_run']})"),
+    ):
+        a = m[when]
+        s = sc[when] = a["tuning"]["scenarios"][0]
+        v = a["validation"]
+        lines.append(
+            f"| {label} | {_poles(a['poles'])} | {a['sky']:.3g} | {s['J']:.3g} | {_g(s['rise_time_s'])} "
+            f"| {_g(s['overshoot_pct'])} | {s['body_acc_wk_rms']:.4g} "
+            f"({s['body_acc_wk_rms'] / pm['body_acc_wk_rms']:.3g}) | {s['tyre_load_rms_ratio']:.3g} "
+            f"({s['tyre_load_rms_ratio'] / pm['tyre_load_rms_ratio']:.3g}) | {s['tyre_load_ratio_peak']:.3g} "
+            f"| {s['time_off_ground_s']:.3g} | {v['n_meet']}/{v['n']} |"
+        )
+    with open(os.path.join(d, "history.csv"), newline="") as f:
+        h0 = next(csv.DictReader(f))
+    wc, wt = float(tcfg["w_comfort"]), float(tcfg["w_tyre"])
+    b, a = sc["before"], sc["after"]
+    iso = {}
+    for label, sets in (
+        ("start", ["controllers.fbl_sky.prefilter_pole=80.0"]),
+        (
+            "tuned",
+            [
+                "controllers.fbl_sky.prefilter_pole=80.0",
+                f"controllers.fbl_sky.poles={json.dumps(m['after']['poles'])}",
+                f"controllers.fbl_sky.sky={m['after']['sky']!r}",
+            ],
+        ),
+    ):
+        rd = os.path.join(out, f"run_iso_sky_{label}")
+        argv = ["run", os.path.join(CONFIGS, "sweep_road_class.toml"), "--out", rd, "--ensemble", "0"]
+        _main(argv + [x for kv in sets for x in ("--set", kv)])
+        with open(os.path.join(rd, "metrics.json")) as f:
+            r = json.load(f)["fbl_sky"]
+        iso[label] = (r["status"], r["ratio_to_passive"]["body_acc_wk_rms"])
+
+    def iso_txt(label):
+        status, ratio = iso[label]
+        how = "runs through" if status == "ok" else f"fails ({status}; measured up to the failure)"
+        return f"{how} at {ratio:.3g}x passive's a_w"
+
+    lines += [
+        "",
+        f"Passive on this bump: a_w {pm['body_acc_wk_rms']:.3g} m/s^2, RMS tyre load "
+        f"{pm['tyre_load_rms_ratio']:.3g} x static. The first iterate's loss of {float(h0['loss']):.3g} "
+        f"has overshoot and rise penalties of {float(h0['p_overshoot']):.3g} and {float(h0['p_rise']):.2g}, "
+        f"against {wc:g} x {float(h0['p_comfort']):.3g} for comfort and {wt:g} x "
+        f"{float(h0['p_tyre']):.2g} for the tyre. Tuning changes a_w by "
+        f"{100 * (a['body_acc_wk_rms'] / b['body_acc_wk_rms'] - 1):+.1f} % and the RMS tyre load by "
+        f"{100 * (a['tyre_load_rms_ratio'] / b['tyre_load_rms_ratio'] - 1):+.1f} %. On ISO 8608 C at "
+        f"20 m/s (prefilter 80 rad/s) the starting controller {iso_txt('start')}, the tuned one "
+        f"{iso_txt('tuned')}.",
+    ]
+    results["skytune"] = {"metrics": m, "iso": iso}
+    return "\n".join(lines)
+
+
+def section_bode(out: str, results: dict) -> str:
+    """`python -m experiments.bode`'s responses (no figures): each controller's largest excited
+    |z| of the sampled loop and, where stable, its body-acceleration peak."""
+    from experiments import bode
+
+    f, H, radius, _ = bode.responses(os.path.join(CONFIGS, "sweep_road_class.toml"), bode.SMOOTH)
+    lines = [
+        "| controller | largest excited abs(z) | drawn | body acceleration peak (m/s^2 per m of road) |",
+        "|---|---|---|---|",
+    ]
+    for name in H:
+        a = np.abs(H[name]["body_acc"])
+        i = int(np.argmax(a))
+        peak = f"{a[i]:.4g} at {f[i]:.2g} Hz" if radius[name] < 1 else "no steady response"
+        lines.append(f"| {name} | {radius[name]:.6g} | {'yes' if radius[name] < 1 else 'no'} | {peak} |")
+    results["bode"] = {n: float(radius[n]) for n in H}
+    return "\n".join(lines)
+
+
+def _cell(v) -> str:
+    return str(v).replace("|", "\\|")
+
+
+def section_perf(out: str, results: dict, path: str = BENCH_RESULTS) -> str:
+    """The Performance block: every row and target of `benchmarks/results.json` (written by
+    `python -m benchmarks.run`), with the machine, date and load it records. Timings depend on the
+    machine, so nothing is re-measured here; `tests/test_reproduce.py` checks that the README's
+    block equals the rendering of the committed file."""
+    with open(path) as f:
+        r = json.load(f)
+    m, v = r.get("machine", {}), r.get("versions", {})
+    la0, la1 = m.get("load_avg_start"), m.get("load_avg_end")
+    load = ""
+    if la0:
+        load = f"; load average (1 min) {la0[0]:.1f} at the start"
+        if la1:
+            load += f", {la1[0]:.1f} at the end"
+    wall = r.get("total_wall_s")
+    head = (
+        f"`{r.get('command', 'python -m benchmarks.run')}`, {r.get('date', 'date not recorded')}: "
+        f"{m.get('cpu_model') or m.get('processor') or 'CPU not recorded'}, {m.get('cpu_count')} cores, "
+        f"{len(m.get('jax_devices', []))} JAX device(s) in the parent process, Python {m.get('python')}, "
+        f"jax {v.get('jax')}{load}" + (f"; {wall / 60:.0f} min in all." if wall else ".")
+    )
+    lines = [head, "", "| workload | metric | value | note |", "|---|---|---|---|"]
+    for name, w in r.get("workloads", {}).items():
+        if "rows" in w:
+            lines += [
+                "| " + " | ".join(_cell(c) for c in (list(row) + ["", "", "", ""])[:4]) + " |"
+                for row in w["rows"]
+            ]
+        else:
+            why = w.get("skipped") or (
+                "failed: " + (w.get("failed") or "").strip().splitlines()[-1:][0]
+                if w.get("failed")
+                else "no rows"
+            )
+            lines.append(f"| {name} | not run | | {_cell(why)} |")
+    lines += ["", "| target | value | goal | met |", "|---|---|---|---|"]
+    for t in r.get("targets", []):
+        lines.append(
+            f"| {t['name']} | {t['value']:.4g} | {t['target']:.4g} | {'yes' if t['met'] else '**no**'} |"
+        )
+    n_met = sum(bool(t["met"]) for t in r.get("targets", []))
+    lines += ["", f"{n_met} of {len(r.get('targets', []))} targets met in this run."]
+    results["perf"] = {"date": r.get("date"), "n_targets": len(r.get("targets", [])), "n_met": n_met}
+    return "\n".join(lines)
+
+
+def section_sweepbench(out: str, results: dict, path: str = BENCH_SWEEP) -> str:
+    """Sweep throughput and the 100k-scenario sweep's memory, rendered from the committed
+    `benchmarks/sweep_full.json` (`python -m benchmarks.bench_sweep --json ...`, full mode)."""
+    with open(path) as f:
+        r = json.load(f)
+    raw = r["raw"]
+    thr = raw["throughput"]
+    devs = sorted(thr, key=int)
+    sizes = sorted({int(b) for d in devs for b in thr[d]})
+    horizon = next(
+        (
+            re.search(r"([0-9.]+) s horizon", row[1]).group(1)
+            for row in r.get("rows", [])
+            if re.search(r"B=\d+ runs/s.*?([0-9.]+) s horizon", row[1])
+        ),
+        "?",
+    )
+    lines = [
+        "Scenario-controller runs/s of `configs/sweep_random.toml` (PID and exact FBL), "
+        f"{horizon} s horizon, median chunk after the first, each device count in its own process:",
+        "",
+        "| chunk | " + " | ".join(str(b) for b in sizes) + " |",
+        "|---" * (len(sizes) + 1) + "|",
+    ]
+    label = {"1": "1 device"}
+    for d in devs:
+        cells = [f"{thr[d][str(b)]['runs_per_s']:.0f}" if str(b) in thr[d] else "" for b in sizes]
+        lines.append(f"| {label.get(d, f'{d} host devices')} | " + " | ".join(cells) + " |")
+    if "1" in thr and len(devs) > 1:
+        d = devs[-1]
+        cells = [
+            f"{thr[d][str(b)]['runs_per_s'] / thr['1'][str(b)]['runs_per_s']:.2f}"
+            if str(b) in thr[d] and str(b) in thr["1"]
+            else ""
+            for b in sizes
+        ]
+        lines.append("| ratio | " + " | ".join(cells) + " |")
+    first = [e["first_chunk_s"] for d in devs for e in thr[d].values()]
+    rss = [e["peak_rss_mib"] for d in devs for e in thr[d].values()]
+    lines += [
+        "",
+        f"First chunk (compile + run) {min(first):.0f}-{max(first):.0f} s; peak RSS "
+        f"{min(rss) / 1024:.1f}-{max(rss) / 1024:.1f} GiB (a chunk keeps its trajectories). "
+        f"J on 1 vs {devs[-1]} devices differs by up to {raw['max_rel_diff_J_1_vs_2_dev']:.2g} relative.",
+    ]
+    mem = raw.get("memory_100k")
+    row = next((row for row in r.get("rows", []) if row[1].startswith("100k")), None)
+    if mem:
+        t = re.search(r"([0-9.]+) s horizon", row[1]).group(1) if row else "?"
+        ok = "finished" if mem["rc"] == 0 else f"exited {mem['rc']}"
+        lines.append(
+            f"100k scenarios (`avss sweep configs/sweep_random.toml --set sweep.n=100000`, 2 controllers, "
+            f"{t} s horizon, chunks of 256, in a fresh process) {ok} in {int(mem['wall_s'] // 60)} min "
+            f"{mem['wall_s'] % 60:.0f} s with a peak resident memory of {mem['peak_rss_mib']:.0f} MiB."
+        )
+    results["sweepbench"] = {"sizes": sizes, "devices": devs}
+    return "\n".join(lines)
+
+
 RUNNERS = {
     "model": section_model,
+    "zeros": section_zeros,
     "zn": section_zn,
     "identify": section_identify,
     "tune": section_tune,
@@ -415,6 +983,13 @@ RUNNERS = {
     "accuracy": section_accuracy,
     "sweep": section_sweep,
     "comfort": section_comfort,
+    "nnfbl": section_nnfbl,
+    "nncontrol": section_nncontrol,
+    "roadclass": section_roadclass,
+    "skytune": section_skytune,
+    "bode": section_bode,
+    "perf": section_perf,
+    "sweepbench": section_sweepbench,
 }
 
 

@@ -1,5 +1,7 @@
 """Issue 11: the README's result blocks come from `python -m experiments.reproduce`, and the
-headline claims hold from perturbed starts (slow: the full 5 s runs, about 8 minutes here)."""
+headline claims hold from perturbed starts (slow: the full 5 s runs, some minutes here). The
+blocks rendered from committed benchmark files (`reproduce.FILE_SECTIONS`) are also checked
+without running anything (fast)."""
 
 from __future__ import annotations
 
@@ -33,6 +35,24 @@ def test_readme_blocks_equal_the_reproduce_command(reproduced):
     assert set(readme) == set(reproduce.SECTIONS)
     for name in reproduce.SECTIONS:
         assert readme[name] == blocks[name], f"README block {name!r} is stale: run --update-readme"
+
+
+@pytest.mark.parametrize("name", reproduce.FILE_SECTIONS)
+def test_readme_benchmark_blocks_equal_the_committed_results(name, tmp_path):
+    """The Performance block renders `benchmarks/results.json` and the sweep-throughput block
+    `benchmarks/sweep_full.json` (machine-dependent timings, not re-measured): the README shows
+    what the committed files hold."""
+    with open(reproduce.README) as f:
+        readme = reproduce.readme_blocks(f.read())
+    assert name in readme, f"README.md has no block {name!r}"
+    assert readme[name] == reproduce.RUNNERS[name](str(tmp_path), {}), (
+        f"README block {name!r} is stale: run python -m experiments.reproduce --only {name} --update-readme"
+    )
+
+
+def test_every_section_has_a_readme_block():
+    with open(reproduce.README) as f:
+        assert set(reproduce.readme_blocks(f.read())) == set(reproduce.SECTIONS)
 
 
 def _meets(m: dict) -> None:
@@ -87,3 +107,17 @@ def test_accuracy_block_bounds_the_documented_error(reproduced):
     assert set(acc) == {"pid.n_sub1", "pid.n_sub2", "fbl_fast.n_sub1", "fbl_fast.n_sub2"}
     assert all(0 < v < 5e-5 for v in acc.values())
     assert acc["pid.n_sub2"] < acc["pid.n_sub1"] and acc["fbl_fast.n_sub2"] < acc["fbl_fast.n_sub1"]
+    # the open loop (passive plant through the bump): inside the 1e-6 m requirement at one step
+    ol = results["accuracy_open_loop"]
+    assert 0 < ol["n_sub2"] < ol["n_sub1"] < 1e-6
+
+
+@pytest.mark.slow
+def test_npc_meets_in_every_member(reproduced):
+    """Issue 12: NN predictive control meets the requirements in the paper run's 8 members and in
+    32 more (seed 0), with J below the Table 2 PID's."""
+    _, _, results = reproduced
+    npc, pid = results["paper"]["npc"], results["paper"]["pid"]
+    assert npc["ensemble"]["verdict"] == "met" and npc["J"] < pid["J"]
+    e32 = results["nncontrol"]["npc_ensemble32"]
+    assert e32["n"] == 32 and e32["n_meet"] == 32
