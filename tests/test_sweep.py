@@ -17,6 +17,7 @@ import subprocess
 import sys
 import textwrap
 
+import equinox as eqx
 import jax
 import numpy as np
 import pyarrow.parquet as pq
@@ -28,6 +29,7 @@ from avss_jax import sweep as S
 from avss_jax.config import build, resolve
 from avss_jax.experiment import evaluate_jit
 from avss_jax.simulate import STATUS_NAMES
+from avss_jax.sweep.plan import _partition
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROW_RTOL = 1e-9  # the bound: a sweep row equals the single run within 1e-9 relative
@@ -269,7 +271,7 @@ def test_plan_discovers_what_each_key_sets():
     raw["sweep"]["grid"] = {"plant.ms": [250.0, 300.0, 450.0], "plant.u_max": [1e-3, 2e-3]}
     plan = S.plan_sweep(resolve(raw))
     paths = {
-        n: jax.tree_util.tree_flatten_with_path(S._eval_args(build(resolve(raw)), n))[0]
+        n: jax.tree_util.tree_flatten_with_path(_partition(build(resolve(raw)), n)[0])[0]
         for n in plan.controllers
     }
 
@@ -378,6 +380,10 @@ def test_shipped_configs_smoke(name, n, sets, tmp_path):
     cfg = cli.read_config(path)
     full = S.plan_sweep(cfg)
     assert full.n_scenarios == {"sweep_random": 1024}.get(name, n)
+    for c in full.controllers:  # a non-array leaf (an MLP's activation) is static, not an input
+        assert all(eqx.is_array(x) for x in full.leaves[c])
+    if name == "sweep_speed_height":
+        assert all(any(map(callable, jax.tree.leaves(full.statics[c]))) for c in ("npc", "nnfbl_lie"))
     names = {c["name"] for c in cfg["controllers"]}
     assert {"pid", "fbl"} <= names
     out = tmp_path / "out"
