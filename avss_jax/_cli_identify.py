@@ -177,7 +177,8 @@ def run(args) -> int:
     import jax.random as jr
 
     from .config import build
-    from .identification import run_identification
+    from .identification import identify_solver, run_identification
+    from .params import ParameterError
 
     scen = build(cfg)
     Ts = cfg["sim"]["Ts"]
@@ -188,6 +189,10 @@ def run(args) -> int:
             f"[avss identify] iter {int(n):4d}  cost {float(cost):.6e}  lambda {float(lam):.3g}", flush=True
         )
 
+    try:  # the LM settings of the section, built once
+        solver = identify_solver(idc, callback=progress, callback_every=max(1, idc["max_iter"] // 10))
+    except ParameterError as e:
+        raise UserError(f"identify.{e.field}: {str(e).split(' ', 1)[1]}") from None
     print(
         f"[avss identify] {idc['n_samples']} samples at Ts_model = {idc['hold'] * Ts:g} s, "
         f"{idc['mode']} loop, {idc['n_restarts']} restarts x {idc['max_iter']} LM iterations",
@@ -199,8 +204,7 @@ def run(args) -> int:
         Ts=Ts,
         road=scen.road if idc["with_road"] else None,
         key=jr.PRNGKey(idc["seed"]),
-        callback=progress,
-        callback_every=max(1, idc["max_iter"] // 10),
+        solver=solver,
     )
     if out["data_status"] != 0:
         raise UserError(

@@ -94,6 +94,7 @@ def run_lie(args, cfg: dict) -> int:
     import jax.random as jr
 
     from .config import build
+    from .lm import Marq
     from .model_io_lie import save_lie
     from .nn_lie import LieStructure, closed_loop_states, fit_lie_networks, fit_report, lie_targets
 
@@ -126,7 +127,7 @@ def run_lie(args, cfg: dict) -> int:
         structure,
         key=jr.PRNGKey(idc["seed"]),
         n_restarts=idc["n_restarts"],
-        max_iter=idc["max_iter"],
+        solver=Marq(max_iter=idc["max_iter"], jacobian="rows"),
     )
     fits = {"train": fit_report(nets, Xtr, Ltr[:, 4], Gtr), "held_out": fit_report(nets, Xte, Lte[:, 4], Gte)}
     h = fits["held_out"]

@@ -26,14 +26,15 @@ and the residual auto-correlation and residual-input cross-correlation with thei
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .controllers import AbstractController
+from .controllers.excited import Excited
 from .controllers.pid import PID
+from .lm import Marq, result_code
 from .nniol import NNIOLModel, make_regressors
 from .params import PlantParams
 from .reference import StepSequence
@@ -43,13 +44,14 @@ from .simulate import Simulator, simulate
 __all__ = [
     "multilevel_steps",
     "prbs",
-    "Excited",
     "generate_data",
     "decimate",
     "split",
     "normalised_fit",
     "correlations",
     "validate",
+    "identify_solver",
+    "run_identification",
 ]
 
 
@@ -97,40 +99,6 @@ def prbs(key: PRNGKeyArray, n: int, amplitude: float, hold: int) -> Float[Array,
         raise ValueError(f"need hold >= 1, got {hold}")
     bits = jr.bernoulli(key, 0.5, (n // hold + 1,))
     return amplitude * jnp.where(jnp.repeat(bits, hold)[:n], 1.0, -1.0)
-
-
-class Excited(AbstractController):
-    """`u(k) = clip(base(k) + excitation(k), ±u_max)`, held for `hold` samples (data generation).
-
-    With `base = None` the input is the excitation alone (open loop: "play this sequence").
-    The base controller is stepped every `hold` samples only, i.e. it runs at `hold * Ts`.
-    """
-
-    excitation: Float[Array, " n"]
-    base: AbstractController | None
-    u_max: Float[Array, ""]
-    hold: int = eqx.field(static=True, default=1)
-
-    def init(self, plant, Ts):
-        base = None if self.base is None else self.base.init(plant, Ts * self.hold)
-        return {"k": jnp.zeros((), int), "u": jnp.zeros(()), "base": base}
-
-    def step(self, state, t, measurement, reference):
-        k = state["k"]
-        due = k % self.hold == 0
-
-        def fresh(_):
-            e = self.excitation[jnp.minimum(k, self.excitation.shape[0] - 1)]
-            if self.base is None:
-                return jnp.clip(e, -self.u_max, self.u_max), state["base"]
-            ub, bs = self.base.step(state["base"], t, measurement, reference)
-            return jnp.clip(ub + e, -self.u_max, self.u_max), bs
-
-        def held(_):
-            return state["u"], state["base"]
-
-        u, base = jax.lax.cond(due, fresh, held, None)
-        return u, {"k": k + 1, "u": u, "base": base}
 
 
 def generate_data(
@@ -290,6 +258,23 @@ def excitation_signal(key: PRNGKeyArray, settings: dict, n: int) -> Float[Array,
     return multilevel_steps(key, n, settings["amplitude"], settings["hold_min"], settings["hold_max"])
 
 
+def identify_solver(settings: dict, **overrides) -> Marq:
+    """The `Marq` of an `[identify]` settings dict: `max_iter` and `weight_decay` from it, the
+    row-by-row Jacobian (NNIOL's residuals are row-separable) and `marq`'s other defaults.
+
+    **Arguments:**
+
+    - `settings`: the resolved `[identify]` section.
+    - `overrides`: further `Marq` fields (e.g. `callback`, `callback_every`).
+    """
+    return Marq(
+        max_iter=settings["max_iter"],
+        weight_decay=settings["weight_decay"],
+        jacobian="rows",
+        **overrides,
+    )
+
+
 def run_identification(
     plant: PlantParams,
     settings: dict,
@@ -297,8 +282,7 @@ def run_identification(
     Ts: float = 1e-3,
     road: AbstractRoad | None = None,
     key: PRNGKeyArray,
-    callback=None,
-    callback_every: int = 50,
+    solver: Marq | None = None,
 ) -> dict:
     """Data generation, LM training and validation from an `[identify]` settings dict.
 
@@ -309,7 +293,8 @@ def run_identification(
     - `Ts`: simulation sample time; the model runs at `settings["hold"] * Ts`.
     - `road`: road during data generation (default flat).
     - `key`: PRNG key; data and weights are functions of it alone.
-    - `callback`, `callback_every`: LM progress reporting (`avss_jax.lm.levenberg_marquardt`).
+    - `solver`: the `avss_jax.lm.Marq` that trains the model (default `identify_solver(settings)`);
+      the `avss identify` CLI passes one with a progress callback.
 
     **Returns:**
 
@@ -346,10 +331,7 @@ def run_identification(
         structure,
         key=k_init,
         n_restarts=settings["n_restarts"],
-        max_iter=settings["max_iter"],
-        weight_decay=settings["weight_decay"],
-        callback=callback,
-        callback_every=callback_every,
+        solver=identify_solver(settings) if solver is None else solver,
     )
     val = validate(model, yv, uv, settings["corr_lags"])
     train_fit = validate(model, yt, ut, settings["corr_lags"])
@@ -371,7 +353,7 @@ def run_identification(
             "costs": np.asarray(result.costs).tolist(),
             "best_index": int(result.best_index),
             "n_iter": int(result.best.n_iter),
-            "reason": int(result.best.reason),
+            "reason": int(result_code(result.best.result)),
         },
         "g_at_rest": float(model.g_value(phi_g0)),
         "train": {k: train_fit[k] for k in ("fit_one_step", "fit_increment", "fit_free_run")},

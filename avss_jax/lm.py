@@ -12,6 +12,11 @@ decay `D` (scalar or `(P,)`), the criterion is `marq`'s
 
     cost(theta) = (r'r + theta' diag(D) theta) / (2 N).
 
+**Solver.** `Marq` is a solver Module in the shape of optimistix's: its settings are fields
+(Table 3's 500 passes by default), `Marq.init` evaluates the starting point, `Marq.step` does one
+pass and `Marq.terminate` says whether to stop and why. `levenberg_marquardt` runs them in one
+`lax.while_loop` inside `eqx.filter_jit`; `train_restarts` `vmap`s it over initialisations.
+
 **Iteration** (one per pass, accepted or not; `max_iter` counts passes like `marq`):
 
 1. `G = J'r - D theta`, `H = J'J + diag(D + lambda)`; solve `H h = G` (Cholesky of the normal
@@ -21,18 +26,19 @@ decay `D` (scalar or `(P,)`), the criterion is `marq`'s
    `lambda *= 2` if `rho < 0.25` (a non-finite candidate counts as `rho = -inf`).
 4. Accept the step only if the cost decreased; the Jacobian is re-evaluated only then.
 
-**Stopping** (`reason` codes in `LMResult.reason`):
+**Stopping** (`LMResults`, in `LMResult.result`):
 
-- `MAX_ITER = 0`: `max_iter` passes done (Table 3's intended stop);
-- `COST_MIN = 1`: `cost < cost_min` (`marq`'s `critmin`);
-- `TOLERANCES = 2`: after an accepted step, *all* of cost decrease `< cost_tol`, gradient
+- `LMResults.max_iter`: `max_iter` passes done (Table 3's intended stop);
+- `LMResults.cost_min`: `cost < cost_min` (`marq`'s `critmin`);
+- `LMResults.tolerances`: after an accepted step, *all* of cost decrease `< cost_tol`, gradient
   `max|dcost/dtheta| < grad_tol` and step `max|h| < step_tol` (NNSYSID's `critterm`,
   `gradterm`, `paramterm` are combined the same way);
-- `LAMBDA_MAX = 3`: `lambda > lambda_max` (`marq`'s stagnation stop: no step can lower the
+- `LMResults.lambda_max`: `lambda > lambda_max` (`marq`'s stagnation stop: no step can lower the
   cost any more, usually rounding at a minimum);
-- `NONFINITE = 4`: the initial cost is not finite.
+- `LMResults.nonfinite`: the initial cost is not finite.
 
-The whole loop is one `lax.while_loop` inside `eqx.filter_jit`; `train_restarts` `vmap`s it.
+`result_code` gives an outcome's index in that order (0 to 4), the integer that
+`identification.json` records as `lm.reason`.
 
 **Why marq's rule and not `optimistix.LevenbergMarquardt`.** optimistix 0.1.0's LM is a
 trust-region style method (damped Newton step solved by QR of the augmented system, its own
@@ -48,7 +54,8 @@ and loaded 2-core CPU, same initialisation, seed 0, times after compilation):
     optimistix.LevenbergMarquardt(1e-8, 1e-8):      cost 2.0648e-07   5.1 s, hit max_steps=500
 
 so optimistix reaches nearly the same cost but is slower and does not terminate within 500
-steps, and it cannot express the reference algorithm; we therefore keep marq's rule.
+steps, and it cannot express the reference algorithm; we therefore keep marq's rule, in
+optimistix's solver shape.
 """
 
 from __future__ import annotations
@@ -61,51 +68,50 @@ import jax
 import jax.numpy as jnp
 import jax.random as jr
 import jax.scipy.linalg as jsl
+import numpy as np
 from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray, PyTree
 
+from .params import ParameterError
+
 __all__ = [
-    "MAX_ITER",
-    "COST_MIN",
-    "TOLERANCES",
-    "LAMBDA_MAX",
-    "NONFINITE",
+    "LMResults",
+    "Marq",
     "LMState",
     "LMResult",
     "RestartsResult",
     "marq_lambda_update",
-    "lm_init",
-    "lm_step",
+    "result_code",
     "levenberg_marquardt",
     "train_restarts",
 ]
 
-MAX_ITER = 0
-COST_MIN = 1
-TOLERANCES = 2
-LAMBDA_MAX = 3
-NONFINITE = 4
-
-REASONS = {
-    MAX_ITER: "max_iter reached",
-    COST_MIN: "cost below cost_min",
-    TOLERANCES: "cost, gradient and step tolerances met",
-    LAMBDA_MAX: "lambda above lambda_max (no further decrease possible)",
-    NONFINITE: "non-finite initial cost",
-}
+JACOBIANS = ("fwd", "rows")
 
 
-class _Config(eqx.Module):
-    # Numeric settings are arrays so that changing them does not recompile.
-    max_iter: int = eqx.field(static=True)
-    callback: Callable | None = eqx.field(static=True)
-    callback_every: int = eqx.field(static=True)
-    weight_decay: Float[Array, " P"]
-    cost_min: Float[Array, ""]
-    cost_tol: Float[Array, ""]
-    grad_tol: Float[Array, ""]
-    step_tol: Float[Array, ""]
-    lambda_max: Float[Array, ""]
+class LMResults(eqx.Enumeration):
+    """Why `marq` stopped (module docstring); the order is that of `result_code`."""
+
+    max_iter = "max_iter passes done"
+    cost_min = "cost below cost_min"
+    tolerances = "cost, gradient and step tolerances met"
+    lambda_max = "lambda above lambda_max (no further decrease possible)"
+    nonfinite = "non-finite initial cost"
+
+
+def result_code(result: LMResults) -> Int[Array, "*batch"]:
+    """The index of `result` in `LMResults` order (`max_iter` 0 ... `nonfinite` 4).
+
+    This is the integer `avss identify` writes as `lm.reason` in `identification.json`.
+    """
+    return jnp.asarray(result._value)
+
+
+def _setting(x):
+    # Numeric settings become arrays so that a new value is traced, not recompiled. NumPy (not
+    # jnp) keeps a default `Marq()` built before `jax_enable_x64` in float64; `init` casts each
+    # to the dtype of `theta`, as the keyword version of this solver did.
+    return x if isinstance(x, jax.Array) else np.asarray(x, dtype=float)
 
 
 class LMState(eqx.Module):
@@ -119,11 +125,13 @@ class LMState(eqx.Module):
     - `cost`: `(r'r + theta'D theta) / (2N)`.
     - `lam`: the damping `lambda`.
     - `n_iter`: passes done.
-    - `reason`: stop code (`MAX_ITER` while running).
-    - `done`: whether a stopping test has fired.
+    - `result`: an `LMResults` (`max_iter` while running).
+    - `done`: whether a stopping test (other than the pass count) has fired.
     - `history`: cost after each pass, `history[0]` the initial cost, NaN-padded,
       `(max_iter + 1,)`.
     - `grad_max`: `max |dcost/dtheta|` at `theta`.
+    - `frozen`: the part of `params` that is not trained (e.g. an NNIOL model's `Scaling`).
+    - `unravel`: maps `theta` back to the trained part of `params` (`ravel_pytree`'s).
     """
 
     theta: Float[Array, " P"]
@@ -132,10 +140,258 @@ class LMState(eqx.Module):
     cost: Float[Array, ""]
     lam: Float[Array, ""]
     n_iter: Int[Array, ""]
-    reason: Int[Array, ""]
+    result: LMResults
     done: Bool[Array, ""]
     history: Float[Array, " H"]
     grad_max: Float[Array, ""]
+    frozen: PyTree
+    unravel: Callable = eqx.field(static=True)
+
+    def params(self, theta: Float[Array, " P"] | None = None) -> PyTree:
+        """The parameter PyTree at `theta` (default: the state's own)."""
+        return eqx.combine(self.unravel(self.theta if theta is None else theta), self.frozen)
+
+
+class Marq(eqx.Module):
+    """NNSYSID `marq` Levenberg-Marquardt (Table 3), as an optimistix-style solver.
+
+    **Arguments:**
+
+    - `max_iter`: number of passes (Table 3: 500); static, it sizes `history`.
+    - `lambda0`: initial damping (`marq` default 1).
+    - `weight_decay`: `D`, scalar or `(P,)` in `ravel_pytree` order (default 0).
+    - `cost_min`, `cost_tol`, `grad_tol`, `step_tol`, `lambda_max`: stopping tests (module
+      docstring). Set the three tolerances to 0 and `lambda_max=inf` to always run `max_iter`.
+    - `jacobian`: `"fwd"` (default, any `fn`): `jax.jacfwd`, P forward-mode passes. `"rows"`:
+      for residuals whose row `i` depends only on row `i` of every `args` leaf (a one-step-ahead
+      prediction error, as NNIOL's): one `value_and_grad` per row, vmapped. Same Jacobian (to
+      rounding); 13x faster on the Table 3 networks (36 weights, 5000 rows).
+    - `callback`: optional host function `callback(n_iter, cost, lam)`, called through
+      `jax.debug.callback` every `callback_every` passes and at the end. Off by default.
+    - `callback_every`: callback period in passes.
+
+    Numeric settings are arrays (a new value does not recompile); `max_iter`, `jacobian` and
+    the callback are static. An invalid setting raises `avss_jax.params.ParameterError` naming
+    the field (`Marq.<field> ...`).
+    """
+
+    max_iter: int = eqx.field(static=True, default=500)
+    lambda0: Float[ArrayLike, ""] = eqx.field(converter=_setting, default=1.0)
+    weight_decay: Float[ArrayLike, "*P"] = eqx.field(converter=_setting, default=0.0)
+    cost_min: Float[ArrayLike, ""] = eqx.field(converter=_setting, default=0.0)
+    cost_tol: Float[ArrayLike, ""] = eqx.field(converter=_setting, default=1e-7)
+    grad_tol: Float[ArrayLike, ""] = eqx.field(converter=_setting, default=1e-4)
+    step_tol: Float[ArrayLike, ""] = eqx.field(converter=_setting, default=1e-3)
+    lambda_max: Float[ArrayLike, ""] = eqx.field(converter=_setting, default=1e7)
+    jacobian: str = eqx.field(static=True, default="fwd")
+    callback: Callable[[Array, Array, Array], None] | None = eqx.field(static=True, default=None)
+    callback_every: int = eqx.field(static=True, default=10)
+
+    def __check_init__(self):
+        def fail(name, what, value):
+            raise ParameterError(name, f"Marq.{name} {what}, got {value!r}")
+
+        for name, low in (("max_iter", 0), ("callback_every", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                fail(name, f"must be an integer >= {low}", value)
+        if self.jacobian not in JACOBIANS:
+            fail("jacobian", "must be 'fwd' or 'rows'", self.jacobian)
+        if self.callback is not None and not callable(self.callback):
+            fail("callback", "must be callable or None", self.callback)
+        checks = (
+            ("lambda0", lambda v: np.isfinite(v) & (v > 0), "must be finite and > 0"),
+            ("weight_decay", lambda v: np.isfinite(v) & (v >= 0), "must be finite and >= 0"),
+            ("cost_min", lambda v: v >= 0, "must be >= 0"),
+            ("cost_tol", lambda v: v >= 0, "must be >= 0"),
+            ("grad_tol", lambda v: v >= 0, "must be >= 0"),
+            ("step_tol", lambda v: v >= 0, "must be >= 0"),
+            ("lambda_max", lambda v: v > 0, "must be > 0"),
+        )
+        for name, ok, what in checks:
+            try:
+                value = np.asarray(getattr(self, name), dtype=float)
+            except Exception:  # a tracer: checked where it is concrete
+                continue
+            if not np.all(ok(value)):  # NaN fails every test
+                fail(name, what, value.tolist())
+            if name != "weight_decay" and value.ndim != 0:
+                fail(name, "must be a scalar", value.tolist())
+
+    def _settings(self, theta):
+        dtype = theta.dtype
+        wd = jnp.broadcast_to(jnp.asarray(self.weight_decay, dtype=dtype), theta.shape)
+        return wd, {
+            name: jnp.asarray(getattr(self, name), dtype=dtype)
+            for name in ("cost_min", "cost_tol", "grad_tol", "step_tol", "lambda_max")
+        }
+
+    def _residual(self, fn, params_at, theta, args):
+        return jnp.asarray(fn(params_at(theta), args))
+
+    def _residual_and_jac(self, fn, params_at, theta, args):
+        # The sign flip gives J = d prediction / d theta, marq's PSI'.
+        if self.jacobian == "rows":
+            # Row i of r depends on row i of every `args` leaf only: one reverse-mode gradient
+            # per row, vmapped (about 3 forward costs in all, against P for forward mode).
+            def row(theta, a):
+                return fn(params_at(theta), jax.tree.map(lambda x: x[None], a))[0]
+
+            r, g = jax.vmap(jax.value_and_grad(row), in_axes=(None, 0))(theta, args)
+            return r, -g
+
+        # N >> P for system identification, so forward mode (P JVPs) beats reverse mode (N VJPs).
+        def residual(theta):
+            return self._residual(fn, params_at, theta, args)
+
+        return residual(theta), -jax.jacfwd(residual)(theta)
+
+    def init(
+        self,
+        fn: Callable[[PyTree, Any], Float[Array, " N"]],
+        params: PyTree,
+        args: PyTree = None,
+        *,
+        filter_spec: PyTree = eqx.is_inexact_array,
+    ) -> LMState:
+        """The state at the initial `params`: residual, Jacobian, cost, `lambda = lambda0`.
+
+        **Arguments:**
+
+        - `fn`: residual function `fn(params, args) -> r`, `r = target - prediction`, `(N,)`.
+        - `params`: initial parameters (any PyTree, e.g. an `NNIOLModel`).
+        - `args`: data passed to `fn`.
+        - `filter_spec`: which leaves are trained (`eqx.partition` spec; default all inexact
+          arrays). `avss_jax.nniol.nniol_filter_spec` freezes an NNIOL model's scaling.
+
+        **Returns:**
+
+        An `LMState` with `n_iter = 0` (`result = nonfinite` and `done` if the cost is not
+        finite).
+        """
+        dynamic, frozen = eqx.partition(params, filter_spec)
+        theta, unravel = ravel_pytree(dynamic)
+        wd, _ = self._settings(theta)
+
+        def params_at(theta):
+            return eqx.combine(unravel(theta), frozen)
+
+        r, jac = self._residual_and_jac(fn, params_at, theta, args)
+        cost = _wd_cost(theta, r, wd)
+        grad_max, _ = _grad_max(theta, r, jac, wd)
+        history = jnp.full(self.max_iter + 1, jnp.nan, dtype=cost.dtype).at[0].set(cost)
+        finite = jnp.isfinite(cost)
+        return LMState(
+            theta=theta,
+            residual=r,
+            jac=jac,
+            cost=cost,
+            lam=jnp.asarray(self.lambda0, dtype=theta.dtype),
+            n_iter=jnp.array(0),
+            result=LMResults.where(finite, LMResults.max_iter, LMResults.nonfinite),
+            done=~finite,
+            history=history,
+            grad_max=grad_max,
+            frozen=frozen,
+            unravel=unravel,
+        )
+
+    def step(
+        self, fn: Callable[[PyTree, Any], Float[Array, " N"]], state: LMState, args: PyTree = None
+    ) -> LMState:
+        """One `marq` pass from `state` (pure; eager, or under `eqx.filter_jit`).
+
+        **Arguments:**
+
+        - `fn`, `args`: as in `init`.
+        - `state`: an `LMState` from `init` or a previous `step`.
+
+        **Returns:**
+
+        The next `LMState`. The stopping tests are evaluated (`result`, `done`) but not
+        enforced: `terminate` reads them.
+        """
+        theta, r, jac, lam = state.theta, state.residual, state.jac, state.lam
+        n = r.shape[0]
+        wd, tol = self._settings(theta)
+        _, g = _grad_max(theta, r, jac, wd)
+        hess = jac.T @ jac + jnp.diag(wd + lam)
+        chol = jnp.linalg.cholesky(hess)
+        h = jsl.cho_solve((chol, True), g)
+        theta_new = theta + h
+        r_new = self._residual(fn, state.params, theta_new, args)
+        sse = 2 * n * state.cost
+        sse_new = jnp.sum(r_new**2) + jnp.sum(wd * theta_new**2)
+        predicted = h @ g + lam * (h @ h)
+        actual = sse - sse_new
+        ok = jnp.isfinite(sse_new) & jnp.all(jnp.isfinite(h))
+        # Double where: the ratio is only used where predicted > 0 and the candidate is finite.
+        safe_pred = jnp.where(predicted > 0, predicted, 1.0)
+        ratio = jnp.where(ok & (predicted > 0), actual / safe_pred, -jnp.inf)
+        lam_new = marq_lambda_update(lam, ratio)
+        accept = ok & (sse_new < sse)
+
+        def accepted(_):
+            r_a, jac_a = self._residual_and_jac(fn, state.params, theta_new, args)
+            return theta_new, r_a, jac_a
+
+        def rejected(_):
+            return theta, r, jac
+
+        theta_o, r_o, jac_o = jax.lax.cond(accept, accepted, rejected, None)
+        cost_o = jnp.where(accept, sse_new / (2 * n), state.cost)
+        grad_max_o, _ = _grad_max(theta_o, r_o, jac_o, wd)
+        n_iter = state.n_iter + 1
+
+        cost_drop = state.cost - cost_o
+        tol_met = (
+            accept
+            & (cost_drop < tol["cost_tol"])
+            & (grad_max_o < tol["grad_tol"])
+            & (jnp.max(jnp.abs(h)) < tol["step_tol"])
+        )
+        below = cost_o < tol["cost_min"]
+        stuck = lam_new > tol["lambda_max"]
+        where = LMResults.where
+        result = where(
+            below,
+            LMResults.cost_min,
+            where(tol_met, LMResults.tolerances, where(stuck, LMResults.lambda_max, LMResults.max_iter)),
+        )
+        done = below | tol_met | stuck
+
+        if self.callback is not None:
+            cb = self.callback
+
+            def report(n, cost, lam, due):
+                # Filter on the host: under vmap a traced `lax.cond` would become a select and
+                # fire on every pass, so the period test is applied here instead.
+                if bool(due):
+                    cb(n, cost, lam)
+
+            # `state.done` on entry: under vmap finished restarts are still stepped (and discarded).
+            due = ~state.done & ((n_iter % self.callback_every == 0) | done | (n_iter == self.max_iter))
+            jax.debug.callback(report, n_iter, cost_o, lam_new, due)
+
+        return LMState(
+            theta=theta_o,
+            residual=r_o,
+            jac=jac_o,
+            cost=cost_o,
+            lam=lam_new,
+            n_iter=n_iter,
+            result=result,
+            done=done,
+            history=state.history.at[n_iter].set(cost_o),
+            grad_max=grad_max_o,
+            frozen=state.frozen,
+            unravel=state.unravel,
+        )
+
+    def terminate(self, state: LMState) -> tuple[Bool[Array, ""], LMResults]:
+        """Whether to stop after `state`, and the outcome (`LMResults.max_iter` if only the pass
+        count stops it)."""
+        return state.done | (state.n_iter >= self.max_iter), state.result
 
 
 class LMResult(eqx.Module):
@@ -147,8 +403,8 @@ class LMResult(eqx.Module):
     - `cost`: final cost `(r'r + theta'D theta) / (2N)`.
     - `n_iter`: passes done (accepted and rejected steps both count, as in `marq`).
     - `history`: cost after each pass, `history[0]` initial, NaN-padded to `max_iter + 1`.
-    - `reason`: stop code (`MAX_ITER`, `COST_MIN`, `TOLERANCES`, `LAMBDA_MAX`, `NONFINITE`).
-    - `converged`: `reason in (COST_MIN, TOLERANCES)`.
+    - `result`: why it stopped, an `LMResults` (`LMResults[result]` is the message).
+    - `converged`: `result` is `cost_min` or `tolerances`.
     - `lam`: final damping.
     - `grad_max`: final `max |dcost/dtheta|`.
     """
@@ -157,7 +413,7 @@ class LMResult(eqx.Module):
     cost: Float[Array, ""]
     n_iter: Int[Array, ""]
     history: Float[Array, " H"]
-    reason: Int[Array, ""]
+    result: LMResults
     converged: Bool[Array, ""]
     lam: Float[Array, ""]
     grad_max: Float[Array, ""]
@@ -197,47 +453,6 @@ def marq_lambda_update(lam: Float[ArrayLike, ""], ratio: Float[ArrayLike, ""]) -
     return jnp.where(ratio > 0.75, lam / 2, jnp.where(ratio < 0.25, lam * 2, lam))
 
 
-class _Problem:
-    # A plain closure holder, never passed through a JAX transformation boundary: the frozen
-    # part of `params` (e.g. an NNIOL model's scaling) stays traced rather than baked in.
-    def __init__(self, fn, static, unravel, args, jacobian="fwd"):
-        if jacobian not in ("fwd", "rows"):
-            raise ValueError(f"jacobian must be 'fwd' or 'rows', got {jacobian!r}")
-        self.fn = fn
-        self.static = static
-        self.unravel = unravel
-        self.args = args
-        self.jacobian = jacobian
-
-    def residual(self, theta):
-        params = eqx.combine(self.unravel(theta), self.static)
-        return jnp.asarray(self.fn(params, self.args))
-
-    def residual_and_jac(self, theta):
-        # The sign flip gives J = d prediction / d theta, marq's PSI'.
-        if self.jacobian == "rows":
-            # Row i of r depends on row i of every `args` leaf only: one reverse-mode gradient
-            # per row, vmapped (about 3 forward costs in all, against P for forward mode).
-            def row(theta, a):
-                return self.fn(self.params(theta), jax.tree.map(lambda x: x[None], a))[0]
-
-            r, g = jax.vmap(jax.value_and_grad(row), in_axes=(None, 0))(theta, self.args)
-            return r, -g
-        # N >> P for system identification, so forward mode (P JVPs) beats reverse mode (N VJPs).
-        r = self.residual(theta)
-        jac = -jax.jacfwd(self.residual)(theta)
-        return r, jac
-
-    def params(self, theta):
-        return eqx.combine(self.unravel(theta), self.static)
-
-
-def _split(params, filter_spec):
-    dynamic, static = eqx.partition(params, filter_spec)
-    theta, unravel = ravel_pytree(dynamic)
-    return theta, unravel, static
-
-
 def _wd_cost(theta, r, weight_decay):
     return (jnp.sum(r**2) + jnp.sum(weight_decay * theta**2)) / (2 * r.shape[0])
 
@@ -247,241 +462,18 @@ def _grad_max(theta, r, jac, weight_decay):
     return jnp.max(jnp.abs(g)) / r.shape[0], g
 
 
-def _make_config(
-    theta,
-    *,
-    max_iter,
-    weight_decay,
-    cost_min,
-    cost_tol,
-    grad_tol,
-    step_tol,
-    lambda_max,
-    callback,
-    callback_every,
-):
-    dtype = theta.dtype
-    wd = jnp.broadcast_to(jnp.asarray(weight_decay, dtype=dtype), theta.shape)
-    return _Config(
-        max_iter=int(max_iter),
-        callback=callback,
-        callback_every=int(callback_every),
-        weight_decay=wd,
-        cost_min=jnp.asarray(cost_min, dtype=dtype),
-        cost_tol=jnp.asarray(cost_tol, dtype=dtype),
-        grad_tol=jnp.asarray(grad_tol, dtype=dtype),
-        step_tol=jnp.asarray(step_tol, dtype=dtype),
-        lambda_max=jnp.asarray(lambda_max, dtype=dtype),
-    )
-
-
-def _init_state(problem: _Problem, theta, lambda0, config: _Config) -> LMState:
-    r, jac = problem.residual_and_jac(theta)
-    cost = _wd_cost(theta, r, config.weight_decay)
-    grad_max, _ = _grad_max(theta, r, jac, config.weight_decay)
-    history = jnp.full(config.max_iter + 1, jnp.nan, dtype=cost.dtype).at[0].set(cost)
-    finite = jnp.isfinite(cost)
-    return LMState(
-        theta=theta,
-        residual=r,
-        jac=jac,
-        cost=cost,
-        lam=jnp.asarray(lambda0, dtype=theta.dtype),
-        n_iter=jnp.array(0),
-        reason=jnp.where(finite, MAX_ITER, NONFINITE),
-        done=~finite,
-        history=history,
-        grad_max=grad_max,
-    )
-
-
-def _step(problem: _Problem, state: LMState, config: _Config) -> LMState:
-    theta, r, jac, lam = state.theta, state.residual, state.jac, state.lam
-    n = r.shape[0]
-    wd = config.weight_decay
-    _, g = _grad_max(theta, r, jac, wd)
-    hess = jac.T @ jac + jnp.diag(wd + lam)
-    chol = jnp.linalg.cholesky(hess)
-    h = jsl.cho_solve((chol, True), g)
-    theta_new = theta + h
-    r_new = problem.residual(theta_new)
-    sse = 2 * n * state.cost
-    sse_new = jnp.sum(r_new**2) + jnp.sum(wd * theta_new**2)
-    predicted = h @ g + lam * (h @ h)
-    actual = sse - sse_new
-    ok = jnp.isfinite(sse_new) & jnp.all(jnp.isfinite(h))
-    # Double where: the ratio is only used where predicted > 0 and the candidate is finite.
-    safe_pred = jnp.where(predicted > 0, predicted, 1.0)
-    ratio = jnp.where(ok & (predicted > 0), actual / safe_pred, -jnp.inf)
-    lam_new = marq_lambda_update(lam, ratio)
-    accept = ok & (sse_new < sse)
-
-    def accepted(_):
-        r_a, jac_a = problem.residual_and_jac(theta_new)
-        return theta_new, r_a, jac_a
-
-    def rejected(_):
-        return theta, r, jac
-
-    theta_o, r_o, jac_o = jax.lax.cond(accept, accepted, rejected, None)
-    cost_o = jnp.where(accept, sse_new / (2 * n), state.cost)
-    grad_max_o, _ = _grad_max(theta_o, r_o, jac_o, wd)
-    n_iter = state.n_iter + 1
-
-    cost_drop = state.cost - cost_o
-    tol_met = (
-        accept
-        & (cost_drop < config.cost_tol)
-        & (grad_max_o < config.grad_tol)
-        & (jnp.max(jnp.abs(h)) < config.step_tol)
-    )
-    below = cost_o < config.cost_min
-    stuck = lam_new > config.lambda_max
-    reason = jnp.where(
-        below, COST_MIN, jnp.where(tol_met, TOLERANCES, jnp.where(stuck, LAMBDA_MAX, MAX_ITER))
-    )
-    done = below | tol_met | stuck
-
-    if config.callback is not None:
-        cb = config.callback
-
-        def report(n, cost, lam, due):
-            # Filter on the host: under vmap a traced `lax.cond` would become a select and
-            # fire on every pass, so the period test is applied here instead.
-            if bool(due):
-                cb(n, cost, lam)
-
-        # `state.done` on entry: under vmap finished restarts are still stepped (and discarded).
-        due = ~state.done & ((n_iter % config.callback_every == 0) | done | (n_iter == config.max_iter))
-        jax.debug.callback(report, n_iter, cost_o, lam_new, due)
-
-    return LMState(
-        theta=theta_o,
-        residual=r_o,
-        jac=jac_o,
-        cost=cost_o,
-        lam=lam_new,
-        n_iter=n_iter,
-        reason=reason,
-        done=done,
-        history=state.history.at[n_iter].set(cost_o),
-        grad_max=grad_max_o,
-    )
-
-
-def _config_kwargs(max_iter, weight_decay, cost_min, cost_tol, grad_tol, step_tol, lambda_max, cb, every):
-    return dict(
-        max_iter=max_iter,
-        weight_decay=weight_decay,
-        cost_min=cost_min,
-        cost_tol=cost_tol,
-        grad_tol=grad_tol,
-        step_tol=step_tol,
-        lambda_max=lambda_max,
-        callback=cb,
-        callback_every=every,
-    )
-
-
-def lm_init(
-    fn: Callable[[PyTree, Any], Float[Array, " N"]],
-    params: PyTree,
-    args: PyTree = None,
-    *,
-    lambda0: float = 1.0,
-    max_iter: int = 500,
-    weight_decay: Float[ArrayLike, "*P"] = 0.0,
-    cost_min: float = 0.0,
-    cost_tol: float = 1e-7,
-    grad_tol: float = 1e-4,
-    step_tol: float = 1e-3,
-    lambda_max: float = 1e7,
-    filter_spec: PyTree = eqx.is_inexact_array,
-    jacobian: str = "fwd",
-) -> tuple[LMState, Callable[[LMState], LMState], Callable[[LMState], PyTree]]:
-    """Set up the `marq` iteration without running it (for tests and custom loops).
-
-    **Arguments:** as `levenberg_marquardt` (no callback).
-
-    **Returns:**
-
-    `(state, step, to_params)`: the initial `LMState`, a pure function performing one `marq`
-    pass (eager unless you `jax.jit` it), and a function mapping a state's `theta` back to the
-    parameter PyTree.
-    """
-    theta, unravel, static = _split(params, filter_spec)
-    problem = _Problem(fn=fn, static=static, unravel=unravel, args=args, jacobian=jacobian)
-    config = _make_config(
-        theta,
-        **_config_kwargs(max_iter, weight_decay, cost_min, cost_tol, grad_tol, step_tol, lambda_max, None, 1),
-    )
-    state = _init_state(problem, theta, lambda0, config)
-
-    def step(s: LMState) -> LMState:
-        return _step(problem, s, config)
-
-    def to_params(s: LMState) -> PyTree:
-        return problem.params(s.theta)
-
-    return state, step, to_params
-
-
-def lm_step(
-    fn: Callable[[PyTree, Any], Float[Array, " N"]],
-    state: LMState,
-    params: PyTree,
-    args: PyTree = None,
-    *,
-    weight_decay: Float[ArrayLike, "*P"] = 0.0,
-    filter_spec: PyTree = eqx.is_inexact_array,
-    jacobian: str = "fwd",
-) -> LMState:
-    """One `marq` pass from `state` (pure; works eagerly or under `jax.jit`).
-
-    **Arguments:**
-
-    - `fn`: the residual function `fn(params, args) -> r` (target minus prediction).
-    - `state`: an `LMState` from `lm_init` or a previous `lm_step`.
-    - `params`: a parameter PyTree with the structure of the trained one (only its
-      non-trainable part and tree structure are used; `theta` comes from `state`).
-    - `args`: passed to `fn`.
-    - `weight_decay`: `D`, scalar or `(P,)`.
-    - `filter_spec`: trainable leaves (as in `eqx.partition`).
-    - `jacobian`: as in `levenberg_marquardt`.
-
-    **Returns:**
-
-    The next `LMState`. Stopping tests are evaluated but not enforced.
-    """
-    _, unravel, static = _split(params, filter_spec)
-    problem = _Problem(fn=fn, static=static, unravel=unravel, args=args, jacobian=jacobian)
-    config = _make_config(
-        state.theta,
-        **_config_kwargs(state.history.shape[0] - 1, weight_decay, 0.0, 0.0, 0.0, 0.0, jnp.inf, None, 1),
-    )
-    return _step(problem, state, config)
-
-
 @eqx.filter_jit
 def levenberg_marquardt(
     fn: Callable[[PyTree, Any], Float[Array, " N"]],
     params: PyTree,
     args: PyTree = None,
     *,
-    max_iter: int = 500,
-    lambda0: Float[ArrayLike, ""] = 1.0,
-    weight_decay: Float[ArrayLike, "*P"] = 0.0,
-    cost_min: Float[ArrayLike, ""] = 0.0,
-    cost_tol: Float[ArrayLike, ""] = 1e-7,
-    grad_tol: Float[ArrayLike, ""] = 1e-4,
-    step_tol: Float[ArrayLike, ""] = 1e-3,
-    lambda_max: Float[ArrayLike, ""] = 1e7,
+    solver: Marq = Marq(),
     filter_spec: PyTree = eqx.is_inexact_array,
-    jacobian: str = "fwd",
-    callback: Callable[[Array, Array, Array], None] | None = None,
-    callback_every: int = 10,
 ) -> LMResult:
     """Minimise `(r'r + theta'D theta)/(2N)` by NNSYSID `marq` Levenberg-Marquardt (Table 3).
+
+    `solver.init`, then `solver.step` until `solver.terminate`, in one `lax.while_loop`.
 
     **Arguments:**
 
@@ -489,54 +481,33 @@ def levenberg_marquardt(
       Pass the same function object on every call to avoid recompiling.
     - `params`: initial parameters (any PyTree, e.g. an `NNIOLModel`).
     - `args`: data passed to `fn` (traced).
-    - `max_iter`: number of passes (Table 3: 500); static, it sizes `history`.
-    - `lambda0`: initial damping (`marq` default 1).
-    - `weight_decay`: `D`, scalar or `(P,)` in `ravel_pytree` order (default 0).
-    - `cost_min`, `cost_tol`, `grad_tol`, `step_tol`, `lambda_max`: stopping tests (module
-      docstring). Set the three tolerances to 0 and `lambda_max=inf` to always run `max_iter`.
+    - `solver`: a `Marq` with the settings (default: Table 3's 500 passes, `marq`'s defaults).
     - `filter_spec`: which leaves are trained (`eqx.partition` spec; default all inexact
       arrays). `avss_jax.nniol.nniol_filter_spec` freezes an NNIOL model's scaling.
-    - `jacobian`: `"fwd"` (default, any `fn`): `jax.jacfwd`, P forward-mode passes. `"rows"`:
-      for residuals whose row `i` depends only on row `i` of every `args` leaf (a one-step-ahead
-      prediction error, as NNIOL's): one `value_and_grad` per row, vmapped. Same Jacobian (to
-      rounding); 13x faster on the Table 3 networks (36 weights, 5000 rows).
-    - `callback`: optional host function `callback(n_iter, cost, lam)`, called through
-      `jax.debug.callback` every `callback_every` passes and at the end. Off by default.
-    - `callback_every`: callback period in passes.
 
     **Returns:**
 
     An `LMResult`.
     """
-    theta0, unravel, static = _split(params, filter_spec)
-    problem = _Problem(fn=fn, static=static, unravel=unravel, args=args, jacobian=jacobian)
-    config = _make_config(
-        theta0,
-        **_config_kwargs(
-            max_iter,
-            weight_decay,
-            cost_min,
-            cost_tol,
-            grad_tol,
-            step_tol,
-            lambda_max,
-            callback,
-            callback_every,
-        ),
-    )
-    state = _init_state(problem, theta0, lambda0, config)
+    state = solver.init(fn, params, args, filter_spec=filter_spec)
+    # The loop carries the arrays only; the rest (e.g. an MLP's activation) is closed over.
+    carry, static = eqx.partition(state, eqx.is_array)
 
-    def cond(s):
-        return (~s.done) & (s.n_iter < config.max_iter)
+    def cond(c):
+        return ~solver.terminate(eqx.combine(c, static))[0]
 
-    state = jax.lax.while_loop(cond, lambda s: _step(problem, s, config), state)
+    def body(c):
+        return eqx.filter(solver.step(fn, eqx.combine(c, static), args), eqx.is_array)
+
+    state = eqx.combine(jax.lax.while_loop(cond, body, carry), static)
+    _, result = solver.terminate(state)
     return LMResult(
-        params=problem.params(state.theta),
+        params=state.params(),
         cost=state.cost,
         n_iter=state.n_iter,
         history=state.history,
-        reason=state.reason,
-        converged=(state.reason == COST_MIN) | (state.reason == TOLERANCES),
+        result=result,
+        converged=(result == LMResults.cost_min) | (result == LMResults.tolerances),
         lam=state.lam,
         grad_max=state.grad_max,
     )
@@ -549,7 +520,9 @@ def train_restarts(
     init_fn: Callable[[PRNGKeyArray], PyTree],
     fn: Callable[[PyTree, Any], Float[Array, " N"]],
     args: PyTree = None,
-    **lm_kwargs,
+    *,
+    solver: Marq = Marq(),
+    filter_spec: PyTree = eqx.is_inexact_array,
 ) -> RestartsResult:
     """Run `levenberg_marquardt` from `n_restarts` seeded initialisations (vmapped); keep the best.
 
@@ -558,8 +531,8 @@ def train_restarts(
     - `key`: PRNG key, split into `n_restarts` initialisation keys.
     - `n_restarts`: number of initialisations (static).
     - `init_fn`: `init_fn(key) -> params`, e.g. `lambda k: NNIOLModel.init(s, sc, key=k)`.
-    - `fn`, `args`: residual function and data, as in `levenberg_marquardt`.
-    - `lm_kwargs`: any keyword of `levenberg_marquardt`. A `callback` is called once per
+    - `fn`, `args`, `filter_spec`: as in `levenberg_marquardt`.
+    - `solver`: the `Marq`, shared by every restart. Its `callback` is called once per
       restart and report, with that restart's scalar `(n_iter, cost, lam)`.
 
     **Returns:**
@@ -568,7 +541,9 @@ def train_restarts(
     """
     keys = jr.split(key, n_restarts)
     params = eqx.filter_vmap(init_fn)(keys)
-    results = eqx.filter_vmap(lambda p: levenberg_marquardt(fn, p, args, **lm_kwargs))(params)
+    results = eqx.filter_vmap(
+        lambda p: levenberg_marquardt(fn, p, args, solver=solver, filter_spec=filter_spec)
+    )(params)
     costs = results.cost
     best_index = jnp.argmin(jnp.where(jnp.isnan(costs), jnp.inf, costs))
     best = jax.tree_util.tree_map(lambda x: x[best_index] if eqx.is_array(x) else x, results)

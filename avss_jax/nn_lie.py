@@ -34,7 +34,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .controllers.fbl import lie_derivatives
-from .lm import RestartsResult, train_restarts
+from .lm import Marq, RestartsResult, train_restarts
 from .params import PlantParams
 
 __all__ = ["LieStructure", "LieScaling", "LieNetworks", "lie_targets", "fit_lie_networks", "fit_report"]
@@ -172,20 +172,21 @@ def fit_lie_networks(
     *,
     key: PRNGKeyArray,
     n_restarts: int = 1,
-    max_iter: int = 300,
-    **lm_kwargs,
+    solver: Marq | None = None,
 ) -> tuple[LieNetworks, RestartsResult, RestartsResult]:
     """Train `F~` and `G~` by `marq` LM (`avss_jax.lm.train_restarts`), each on its own target.
 
     **Arguments:**
 
     - `X`: training states `(M, 6)`; `F`, `G`: the targets `Lf^4 h`, `Lg Lf^3 h` at `X`.
-    - `structure`: widths and depths; `key`: initial weights; `n_restarts`, `max_iter`: as NNIOL.
-    - `lm_kwargs`: passed on to `avss_jax.lm.levenberg_marquardt`.
+    - `structure`: widths and depths; `key`: initial weights; `n_restarts`: as NNIOL.
+    - `solver`: the `avss_jax.lm.Marq` for both networks (default
+      `Marq(max_iter=300, jacobian="rows")`; the residuals are row-separable). Used as given.
 
     **Returns:** `(networks, f_result, g_result)`.
     """
     structure = LieStructure() if structure is None else structure
+    solver = Marq(max_iter=300, jacobian="rows") if solver is None else solver
     scaling = LieScaling.from_data(X, F, G)
     data = tuple(jnp.asarray(a, dtype=float) for a in (X, F, G))
     skeleton = LieNetworks.init(structure, scaling, key=jr.PRNGKey(0))
@@ -194,9 +195,10 @@ def fit_lie_networks(
     def init_fn(k):
         return LieNetworks.init(structure, scaling, key=k)
 
-    kw = {"jacobian": "rows", "max_iter": max_iter, **lm_kwargs}
-    rf = train_restarts(kf, n_restarts, init_fn, _f_residuals, data, filter_spec=_spec(skeleton, "f"), **kw)
-    rg = train_restarts(kg, n_restarts, init_fn, _g_residuals, data, filter_spec=_spec(skeleton, "g"), **kw)
+    spec_f = _spec(skeleton, "f")
+    rf = train_restarts(kf, n_restarts, init_fn, _f_residuals, data, solver=solver, filter_spec=spec_f)
+    spec_g = _spec(skeleton, "g")
+    rg = train_restarts(kg, n_restarts, init_fn, _g_residuals, data, solver=solver, filter_spec=spec_g)
     nets = eqx.tree_at(lambda m: m.g, rf.best.params, rg.best.params.g)
     return nets, rf, rg
 

@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import jax.random as jr
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
-from .lm import RestartsResult, train_restarts
+from .lm import Marq, RestartsResult, train_restarts
 
 __all__ = [
     "NNIOLStructure",
@@ -455,8 +455,7 @@ def fit_nniol(
     *,
     key: PRNGKeyArray,
     n_restarts: int = 1,
-    max_iter: int = 500,
-    **lm_kwargs,
+    solver: Marq | None = None,
 ) -> tuple[NNIOLModel, RestartsResult]:
     """Identify an NNIOL model from records by Levenberg-Marquardt (Table 3: 500 iterations).
 
@@ -469,14 +468,16 @@ def fit_nniol(
     - `structure`: the `NNIOLStructure` (Table 3 by default).
     - `key`: PRNG key for the initial weights.
     - `n_restarts`: number of random initialisations; the lowest final cost wins.
-    - `max_iter`: LM iterations (Table 3: 500).
-    - `lm_kwargs`: passed on to `avss_jax.lm.levenberg_marquardt`.
+    - `solver`: the `avss_jax.lm.Marq` (default `Marq(jacobian="rows")`: Table 3's 500
+      passes with the row-by-row Jacobian, which NNIOL's row-separable residuals allow). A
+      solver passed here is used as given, so give it `jacobian="rows"` too for speed.
 
     **Returns:**
 
     `(model, result)`: the trained `NNIOLModel` and the `avss_jax.lm.RestartsResult`.
     """
     structure = NNIOLStructure() if structure is None else structure
+    solver = Marq(jacobian="rows") if solver is None else solver
     scaling = Scaling.from_data(y, u)
     data = make_regressors(y, u, structure)
     skeleton = NNIOLModel.init(structure, scaling, key=jr.PRNGKey(0))
@@ -484,14 +485,6 @@ def fit_nniol(
     def init_fn(k):
         return NNIOLModel.init(structure, scaling, key=k)
 
-    result = train_restarts(
-        key,
-        n_restarts,
-        init_fn,
-        nniol_residuals,
-        data,
-        filter_spec=nniol_filter_spec(skeleton),
-        max_iter=max_iter,
-        **{"jacobian": "rows", **lm_kwargs},  # NNIOL residuals are row-separable
-    )
+    spec = nniol_filter_spec(skeleton)
+    result = train_restarts(key, n_restarts, init_fn, nniol_residuals, data, solver=solver, filter_spec=spec)
     return result.best.params, result

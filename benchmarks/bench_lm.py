@@ -2,11 +2,12 @@
 
 Workload: Table 3 networks (n_af = n_bf = 2, n_ag = n_bg = 1, 5/3 tanh units), 5000 samples at
 Ts = 1 ms from `configs/identify.toml`'s closed-loop data, 500 LM iterations, one seeded
-initialisation shared by both. marq runs with the row-by-row Jacobian (`jacobian="rows"`, what
-`avss identify` uses) and, for comparison, with `jax.jacfwd`; SciPy gets the same residual
-function and the same row Jacobian (jitted) through host callbacks and up to 8 function
-evaluations per marq iteration. Reports wall time (median after compilation) and final cost
-`0.5 mean(r^2)`, against the issue 7 targets (<= 1 s, >= 1.4x SciPy, cost <= 1.05x SciPy's).
+initialisation shared by both. marq (`avss_jax.lm.Marq`) runs with the row-by-row Jacobian
+(`Marq(jacobian="rows")`, what `avss identify` uses) and, for comparison, with `jax.jacfwd`; SciPy
+gets the same residual function and the same row Jacobian (jitted) through host callbacks and up
+to 8 function evaluations per marq iteration. Reports wall time (median after compilation) and
+final cost `0.5 mean(r^2)`, against the issue 7 targets (<= 1 s, >= 1.4x SciPy, cost <= 1.05x
+SciPy's).
 
     python -m benchmarks.bench_lm [--quick]
 """
@@ -26,7 +27,7 @@ import scipy.optimize
 
 from avss_jax._cli_identify import IDENTIFY_SCHEMA
 from avss_jax.identification import decimate, excitation_signal, generate_data, split
-from avss_jax.lm import levenberg_marquardt
+from avss_jax.lm import Marq, levenberg_marquardt
 from avss_jax.nniol import (
     NNIOLModel,
     NNIOLStructure,
@@ -61,12 +62,15 @@ def run(quick: bool = False) -> dict:
     model0 = NNIOLModel.init(structure, Scaling.from_data(yt, ut), key=jr.PRNGKey(0))
     data = make_regressors(yt, ut, structure)
     spec = nniol_filter_spec(model0)
-    kw = dict(max_iter=iters, cost_tol=0.0, grad_tol=0.0, step_tol=0.0, lambda_max=jnp.inf, filter_spec=spec)
     marq, res = {}, {}
     for jacobian in ("rows", "fwd"):  # "rows" is what `avss identify` uses
+        # Tolerances off: every run does exactly `iters` passes.
+        solver = Marq(
+            max_iter=iters, cost_tol=0.0, grad_tol=0.0, step_tol=0.0, lambda_max=jnp.inf, jacobian=jacobian
+        )
 
-        def fit(jacobian=jacobian):
-            out = levenberg_marquardt(nniol_residuals, model0, data, jacobian=jacobian, **kw)
+        def fit(solver=solver):
+            out = levenberg_marquardt(nniol_residuals, model0, data, solver=solver, filter_spec=spec)
             jax.block_until_ready(out.cost)
             return out
 

@@ -131,3 +131,16 @@ def test_shipped_table3_model_one_step_fit_on_fresh_data():
     v = idf.validate(model, d["y"], d["u"], 10)
     assert v["fit_one_step"] >= 0.99  # y barely moves in 1 ms: the weak test
     assert v["fit_increment"] < v["fit_one_step"]
+
+
+def test_identify_solver_from_the_section():
+    """The `[identify]` section's LM settings become one `Marq` (the row Jacobian, marq's other
+    defaults); `Excited` is a controller in `avss_jax.controllers`."""
+    from avss_jax.controllers import AbstractController
+    from avss_jax.controllers.excited import Excited
+    from avss_jax.lm import Marq
+
+    solver = idf.identify_solver(dict(TINY, weight_decay=1e-4), callback_every=3)
+    assert (solver.max_iter, solver.jacobian, solver.callback_every) == (15, "rows", 3)
+    assert float(solver.weight_decay) == 1e-4 and float(solver.cost_tol) == float(Marq().cost_tol)
+    assert issubclass(Excited, AbstractController) and Excited.__module__ == "avss_jax.controllers.excited"

@@ -11,14 +11,11 @@ import scipy.optimize  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
 from avss_jax.lm import (  # noqa: E402
-    COST_MIN,
-    LAMBDA_MAX,
-    NONFINITE,
-    TOLERANCES,
+    LMResults,
+    Marq,
     levenberg_marquardt,
-    lm_init,
-    lm_step,
     marq_lambda_update,
+    result_code,
     train_restarts,
 )
 from avss_jax.nniol import (  # noqa: E402
@@ -29,6 +26,7 @@ from avss_jax.nniol import (  # noqa: E402
     nniol_filter_spec,
     nniol_residuals,
 )
+from avss_jax.params import ParameterError  # noqa: E402
 
 NOISE = 1e-5
 
@@ -60,7 +58,11 @@ def problem():
 @pytest.fixture(scope="module")
 def lm_result(problem):
     return levenberg_marquardt(
-        nniol_residuals, problem["model0"], problem["data"], max_iter=300, filter_spec=problem["spec"]
+        nniol_residuals,
+        problem["model0"],
+        problem["data"],
+        solver=Marq(max_iter=300),
+        filter_spec=problem["spec"],
     )
 
 
@@ -138,7 +140,7 @@ def test_restarts_pick_minimum(problem):
         init_fn,
         nniol_residuals,
         problem["data"],
-        max_iter=10,
+        solver=Marq(max_iter=10),
         filter_spec=problem["spec"],
     )
     costs = np.asarray(out.costs)
@@ -165,16 +167,16 @@ def test_restarts_vmap_matches_loop():
         6,
         init_fn,
         _multimodal,
-        max_iter=50,
-        callback=lambda n, c, lam: calls.append((int(n), float(c))),
-        callback_every=10,
+        solver=Marq(
+            max_iter=50, callback=lambda n, c, lam: calls.append((int(n), float(c))), callback_every=10
+        ),
     )
     # One report per restart and period (plus each restart's last pass), never every pass.
     finals = set(np.asarray(out.all_results.n_iter).tolist())
     assert calls and all(n % 10 == 0 or n in finals for n, _ in calls)
     assert len(calls) <= 6 * (50 // 10 + 1)
     keys = jr.split(jr.PRNGKey(0), 6)
-    loop = [float(levenberg_marquardt(_multimodal, init_fn(k), max_iter=50).cost) for k in keys]
+    loop = [float(levenberg_marquardt(_multimodal, init_fn(k), solver=Marq(max_iter=50)).cost) for k in keys]
     np.testing.assert_allclose(out.costs, loop, rtol=1e-10)
     assert float(out.best.cost) == min(loop)
     assert len(np.unique(np.round(loop, 6))) > 1  # the starts really found different minima
@@ -197,16 +199,19 @@ def test_rosenbrock_converges_monotonically():
     out = levenberg_marquardt(
         _rosenbrock,
         jnp.array([-1.2, 1.0]),
-        max_iter=200,
-        cost_min=1e-20,
-        cost_tol=1e-20,
-        grad_tol=1e-14,
-        step_tol=1e-12,
-        callback=lambda *a: calls.append([float(np.asarray(v)) for v in a]),
-        callback_every=5,
+        solver=Marq(
+            max_iter=200,
+            cost_min=1e-20,
+            cost_tol=1e-20,
+            grad_tol=1e-14,
+            step_tol=1e-12,
+            callback=lambda *a: calls.append([float(np.asarray(v)) for v in a]),
+            callback_every=5,
+        ),
     )
     np.testing.assert_allclose(out.params, [1.0, 1.0], atol=1e-8)
-    assert bool(out.converged) and int(out.reason) in (COST_MIN, TOLERANCES)
+    assert bool(out.converged)
+    assert bool((out.result == LMResults.cost_min) | (out.result == LMResults.tolerances))
     hist = np.asarray(out.history)[: int(out.n_iter) + 1]
     assert np.all(np.diff(hist) <= 0)
     assert calls and all(c[0] % 5 == 0 or c[0] == int(out.n_iter) for c in calls)
@@ -223,11 +228,7 @@ def test_weight_decay_matches_ridge():
         lambda th, args: args[1] - args[0] @ th,
         jnp.zeros(4),
         (jnp.asarray(a), jnp.asarray(b)),
-        weight_decay=d,
-        max_iter=100,
-        cost_tol=1e-16,
-        grad_tol=1e-12,
-        step_tol=1e-12,
+        solver=Marq(weight_decay=d, max_iter=100, cost_tol=1e-16, grad_tol=1e-12, step_tol=1e-12),
     )
     ridge = np.linalg.solve(a.T @ a + d * np.eye(4), a.T @ b)
     np.testing.assert_allclose(out.params, ridge, rtol=1e-8)
@@ -237,18 +238,16 @@ def test_weight_decay_matches_ridge():
 
 def test_stagnation_and_nonfinite_are_values():
     out = levenberg_marquardt(lambda x, _: jnp.array([jnp.nan * x[0]]), jnp.array([1.0]))
-    assert int(out.reason) == NONFINITE and int(out.n_iter) == 0
+    assert bool(out.result == LMResults.nonfinite) and int(out.n_iter) == 0
+    assert LMResults[out.result] == "non-finite initial cost"
     assert not bool(out.converged)
     # A minimum with nonzero residual: steps stop lowering the cost and lambda runs away.
     out = levenberg_marquardt(
         lambda x, _: jnp.array([x[0] - 1.0, x[0] + 1.0]),
         jnp.array([5.0]),
-        cost_tol=0.0,
-        grad_tol=0.0,
-        step_tol=0.0,
-        max_iter=500,
+        solver=Marq(cost_tol=0.0, grad_tol=0.0, step_tol=0.0, max_iter=500),
     )
-    assert int(out.reason) == LAMBDA_MAX
+    assert bool(out.result == LMResults.lambda_max)
     np.testing.assert_allclose(out.params, [0.0], atol=1e-10)
 
 
@@ -261,31 +260,107 @@ def test_one_step_jit_matches_eager():
     t = jnp.linspace(0.0, 3.0, 40)
     y = 2.0 * jnp.exp(-1.3 * t) + 0.5 + 0.01 * jnp.sin(7 * t)
     params = {"a": jnp.array(1.0), "b": jnp.array(0.0), "c": jnp.array(0.5)}
-    state, step, to_params = lm_init(_exp_fit, params, (t, y), weight_decay=1e-3)
-    jitted = jax.jit(step)(state)
+    solver = Marq(weight_decay=1e-3)
+    state = solver.init(_exp_fit, params, (t, y))
+    jitted = eqx.filter_jit(solver.step)(_exp_fit, state, (t, y))
     with jax.disable_jit():
-        eager = step(state)
+        eager = solver.step(_exp_fit, state, (t, y))
     for a, b in zip(jax.tree_util.tree_leaves(jitted), jax.tree_util.tree_leaves(eager)):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14)
     assert int(jitted.n_iter) == 1 and float(jitted.cost) <= float(state.cost)
-    # lm_step is the same pass.
-    again = lm_step(_exp_fit, state, params, (t, y), weight_decay=1e-3)
-    np.testing.assert_allclose(again.theta, jitted.theta, rtol=1e-10, atol=1e-14)
-    assert set(to_params(jitted)) == {"a", "b", "c"}
+    assert set(jitted.params()) == {"a", "b", "c"}
+
+
+def test_init_step_terminate_is_the_driver():
+    """A Python loop over `Marq.init`, `step` and `terminate` gives the driver's iterates exactly."""
+    t = jnp.linspace(0.0, 3.0, 40)
+    y = 2.0 * jnp.exp(-1.3 * t) + 0.5 + 0.01 * jnp.sin(7 * t)
+    params = {"a": jnp.array(1.0), "b": jnp.array(0.0), "c": jnp.array(0.5)}
+    solver = Marq(max_iter=60, weight_decay=1e-4, grad_tol=1e-9, step_tol=1e-9, cost_tol=1e-12)
+    step = eqx.filter_jit(solver.step)
+    state = solver.init(_exp_fit, params, (t, y))
+    done, result = solver.terminate(state)
+    while not bool(done):
+        state = step(_exp_fit, state, (t, y))
+        done, result = solver.terminate(state)
+    out = levenberg_marquardt(_exp_fit, params, (t, y), solver=solver)
+    assert 0 < int(out.n_iter) == int(state.n_iter) < 60
+    assert bool(out.result == result) and bool(out.result == LMResults.tolerances)
+    np.testing.assert_array_equal(out.history, state.history)
+    for k in params:
+        np.testing.assert_array_equal(out.params[k], state.params()[k])
+    # The pass count stops it with `max_iter` when nothing else fires.
+    short = Marq(max_iter=3, cost_tol=0.0, grad_tol=0.0, step_tol=0.0)
+    state = short.init(_exp_fit, params, (t, y))
+    for _ in range(3):
+        assert not bool(short.terminate(state)[0])
+        state = short.step(_exp_fit, state, (t, y))
+    done, result = short.terminate(state)
+    assert bool(done) and bool(result == LMResults.max_iter)
+
+
+def test_results_are_an_enumeration_with_messages():
+    assert LMResults[LMResults.max_iter] == "max_iter passes done"
+    assert LMResults[LMResults.tolerances] == "cost, gradient and step tolerances met"
+    assert "lambda_max" in LMResults[LMResults.lambda_max]
+    # `result_code` is the integer `identification.json` records (the old reason codes).
+    names = ["max_iter", "cost_min", "tolerances", "lambda_max", "nonfinite"]
+    assert [int(result_code(getattr(LMResults, k))) for k in names] == list(range(5))
+    # Under vmap the outcome is batched like any other leaf.
+    out = jax.vmap(lambda x0: levenberg_marquardt(_rosenbrock, x0, solver=Marq(max_iter=3)).result)(
+        jnp.array([[-1.2, 1.0], [jnp.nan, 1.0]])
+    )
+    assert result_code(out).tolist() == [0, 4]
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("max_iter", -1),
+        ("max_iter", 2.5),
+        ("callback_every", 0),
+        ("lambda0", 0.0),
+        ("lambda0", jnp.inf),
+        ("weight_decay", -1e-3),
+        ("weight_decay", np.array([1.0, np.nan])),
+        ("cost_min", -1.0),
+        ("cost_tol", np.nan),
+        ("grad_tol", -1e-4),
+        ("step_tol", -1e-3),
+        ("lambda_max", 0.0),
+        ("jacobian", "rev"),
+        ("callback", 3),
+    ],
+)
+def test_settings_are_validated_naming_the_field(field, value):
+    with pytest.raises(ParameterError, match=rf"^Marq\.{field} ") as e:
+        Marq(**{field: value})
+    assert e.value.field == field
+    assert isinstance(e.value, ValueError)
+
+
+def test_settings_are_traced_not_recompiled():
+    """A new tolerance or weight decay is a new array value, not a new compilation."""
+    t = jnp.linspace(0.0, 3.0, 40)
+    y = 2.0 * jnp.exp(-1.3 * t) + 0.5
+    params = {"a": jnp.array(1.0), "b": jnp.array(0.0), "c": jnp.array(0.5)}
+    lm = eqx.debug.assert_max_traces(levenberg_marquardt.__wrapped__, max_traces=1)
+    run = eqx.filter_jit(lm)
+    a = run(_exp_fit, params, (t, y), solver=Marq(max_iter=20, weight_decay=0.0, cost_tol=1e-7))
+    b = run(_exp_fit, params, (t, y), solver=Marq(max_iter=20, weight_decay=1e-2, cost_tol=1e-9))
+    assert float(a.cost) != float(b.cost)
 
 
 def test_row_jacobian_equals_jacfwd(problem, lm_result):
     """`jacobian="rows"` (per-row reverse mode, what NNIOL training uses) gives jacfwd's Jacobian
-    to rounding, so the same iterates; a bad mode name is a clear error."""
+    to rounding, so the same iterates."""
     kw = dict(filter_spec=problem["spec"])
-    s_fwd, _, _ = lm_init(nniol_residuals, problem["model0"], problem["data"], **kw)
-    s_rows, _, _ = lm_init(nniol_residuals, problem["model0"], problem["data"], jacobian="rows", **kw)
+    s_fwd = Marq().init(nniol_residuals, problem["model0"], problem["data"], **kw)
+    s_rows = Marq(jacobian="rows").init(nniol_residuals, problem["model0"], problem["data"], **kw)
     np.testing.assert_allclose(s_rows.residual, s_fwd.residual, rtol=0, atol=1e-13)
     np.testing.assert_allclose(s_rows.jac, s_fwd.jac, rtol=0, atol=1e-12 * float(jnp.max(jnp.abs(s_fwd.jac))))
     rows = levenberg_marquardt(
-        nniol_residuals, problem["model0"], problem["data"], max_iter=300, jacobian="rows", **kw
+        nniol_residuals, problem["model0"], problem["data"], solver=Marq(max_iter=300, jacobian="rows"), **kw
     )
     assert int(rows.n_iter) == int(lm_result.n_iter)
     np.testing.assert_allclose(float(rows.cost), float(lm_result.cost), rtol=1e-6)
-    with pytest.raises(ValueError, match="jacobian"):
-        lm_init(nniol_residuals, problem["model0"], problem["data"], jacobian="rev", **kw)

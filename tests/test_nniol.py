@@ -12,6 +12,7 @@ from avss_jax.nniol import (  # noqa: E402
     NNIOLModel,
     NNIOLStructure,
     Scaling,
+    fit_nniol,
     make_regressors,
     nniol_filter_spec,
     nniol_residuals,
@@ -145,3 +146,26 @@ def test_filter_spec_freezes_scaling():
     # Table 3 sizes: f 3->5->1 (26 weights), g 1->3->1 (10 weights).
     assert n_trainable == 36
     assert eqx.is_array(frozen.scaling.y_std)
+
+
+def test_fit_nniol_takes_the_solver():
+    """`fit_nniol(..., solver=Marq(...))` runs that solver from the seeded initialisations:
+    the iterates of `levenberg_marquardt` on the best restart's start (to rounding: the restarts
+    are vmapped), with the scaling frozen."""
+    from avss_jax.lm import Marq, levenberg_marquardt
+
+    s = NNIOLStructure()
+    y, u = _records(300)
+    solver = Marq(max_iter=6, jacobian="rows", weight_decay=1e-6)
+    model, result = fit_nniol(y, u, s, key=jr.PRNGKey(2), n_restarts=2, solver=solver)
+    assert result.best.history.shape == (7,) and int(result.best.n_iter) <= 6
+    start = NNIOLModel.init(
+        s, Scaling.from_data(y, u), key=jr.split(jr.PRNGKey(2), 2)[int(result.best_index)]
+    )
+    data = make_regressors(y, u, s)
+    alone = levenberg_marquardt(
+        nniol_residuals, start, data, solver=solver, filter_spec=nniol_filter_spec(start)
+    )
+    np.testing.assert_allclose(alone.history, result.best.history, rtol=1e-10)
+    np.testing.assert_allclose(alone.params.f.layers[0].weight, model.f.layers[0].weight, rtol=1e-8)
+    np.testing.assert_array_equal(model.scaling.y_std, start.scaling.y_std)
