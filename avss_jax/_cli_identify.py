@@ -40,116 +40,21 @@ import numpy as np
 
 from .cli import AtomicDir, UserError, add_config_args, read_config, to_jsonable
 
-IDENTIFY_SCHEMA = {
-    "seed": (int, 0),
-    "n_samples": (int, 5000),
-    "hold": (int, 1),
-    "signal": (str, "multilevel"),
-    "amplitude": (float, 5e-4),
-    "hold_min": (int, 5),
-    "hold_max": (int, 50),
-    "mode": (str, "closed"),
-    "with_road": (bool, False),
-    "base_Kp": (float, 0.767),
-    "base_Ti": (float, 0.026),
-    "base_Td": (float, 0.0065),
-    "ref_amplitude": (float, 0.02),
-    "ref_period": (float, 0.4),
-    "train_fraction": (float, 0.7),
-    "n_af": (int, 2),
-    "n_bf": (int, 2),
-    "n_ag": (int, 1),
-    "n_bg": (int, 1),
-    "delay": (int, 1),
-    "hidden_f": (int, 5),
-    "hidden_g": (int, 3),
-    "max_iter": (int, 500),
-    "n_restarts": (int, 4),
-    "weight_decay": (float, 0.0),
-    "corr_lags": (int, 25),
-}
-_POSITIVE_INTS = (
-    "n_samples",
-    "hold",
-    "hold_min",
-    "hold_max",
-    "n_af",
-    "n_bf",
-    "n_ag",
-    "n_bg",
-    "delay",
-    "hidden_f",
-    "hidden_g",
-    "max_iter",
-    "n_restarts",
-    "corr_lags",
-)
-MAX_ITER = 100_000  # identify.max_iter
-MAX_LM_BYTES = 4 * 2**30  # the LM Jacobians of all restarts (estimate in resolve_identify)
-
 
 def resolve_identify(section: dict, u_max: float) -> dict:
-    """Validate `[identify]` strictly and fill defaults; raises `UserError` naming `identify.<key>`."""
-    from .config import ConfigError, _check_value
+    """Validate `[identify]` strictly and fill defaults (the fields of
+    `identification.IdentifySettings`); raises `UserError` naming `identify.<key>`."""
+    from .identification import IdentifySettings
+    from .schema import ConfigError, construct, read
 
-    if not isinstance(section, dict):
-        raise UserError("identify: expected a table")
-    out = {}
-    for k, v in section.items():
-        if k not in IDENTIFY_SCHEMA:
-            raise UserError(f"identify.{k}: unknown key (known: {', '.join(sorted(IDENTIFY_SCHEMA))})")
-        try:
-            out[k] = _check_value(f"identify.{k}", IDENTIFY_SCHEMA[k][0], v)
-        except ConfigError as e:
-            raise UserError(str(e)) from None
-    for k, (_, default) in IDENTIFY_SCHEMA.items():
-        out.setdefault(k, default)
-    from .config import MAX_SAMPLES
-
-    for k in _POSITIVE_INTS:
-        if out[k] < 1:
-            raise UserError(f"identify.{k}: must be >= 1, got {out[k]}")
-    if out["seed"] < 0:
-        raise UserError(f"identify.seed: must be >= 0, got {out['seed']}")
-    if out["max_iter"] > MAX_ITER:
-        raise UserError(f"identify.max_iter: at most {MAX_ITER}, got {out['max_iter']}")
-    if out["n_samples"] * out["hold"] > MAX_SAMPLES:
-        raise UserError(
-            f"identify.n_samples: {out['n_samples']} x identify.hold {out['hold']} simulated samples, "
-            f"more than the maximum {MAX_SAMPLES} (config.MAX_SAMPLES)"
-        )
-    if out["hold_max"] < out["hold_min"]:
-        raise UserError(f"identify.hold_max: must be >= identify.hold_min, got {out['hold_max']}")
-    if out["signal"] not in ("multilevel", "prbs"):
-        raise UserError(f"identify.signal: must be 'multilevel' or 'prbs', got {out['signal']!r}")
-    if out["mode"] not in ("closed", "open"):
-        raise UserError(f"identify.mode: must be 'closed' or 'open', got {out['mode']!r}")
-    if not 0 < out["amplitude"] <= u_max:
+    try:
+        out = read(IdentifySettings, section, "identify")
+        construct(IdentifySettings, "identify", **out)
+    except ConfigError as e:
+        raise UserError(str(e)) from None
+    if not out["amplitude"] <= u_max:
         raise UserError(
             f"identify.amplitude: must be in (0, plant.u_max = {u_max:g}], got {out['amplitude']}"
-        )
-    if not 0 < out["train_fraction"] < 1:
-        raise UserError(f"identify.train_fraction: must be in (0, 1), got {out['train_fraction']}")
-    for k in ("base_Ti", "ref_period"):
-        if out[k] <= 0:
-            raise UserError(f"identify.{k}: must be > 0, got {out[k]}")
-    for k in ("base_Kp", "base_Td", "ref_amplitude", "weight_decay"):
-        if out[k] < 0:
-            raise UserError(f"identify.{k}: must be >= 0, got {out[k]}")
-    n_model = out["n_samples"]
-    lag = max(out["n_af"], out["n_ag"], out["delay"] + out["n_bf"] - 1, out["delay"] + out["n_bg"] - 1)
-    if min(out["train_fraction"], 1 - out["train_fraction"]) * n_model <= lag + out["corr_lags"] + 2:
-        raise UserError(f"identify.n_samples: {n_model} is too few for the lags and the split")
-    # LM holds one (rows x parameters) float64 Jacobian per restart, plus its working copies.
-    n_phi_f = out["n_af"] + out["n_bf"] - 1
-    n_phi_g = out["n_ag"] + out["n_bg"] - 1
-    n_par = out["hidden_f"] * (n_phi_f + 2) + 1 + out["hidden_g"] * (n_phi_g + 2) + 1
-    est = 3 * 8 * out["n_restarts"] * out["n_samples"] * out["train_fraction"] * n_par
-    if est > MAX_LM_BYTES:
-        raise UserError(
-            f"identify.n_samples: {out['n_samples']} samples x {n_par} parameters x "
-            f"identify.n_restarts {out['n_restarts']} need ~{est / 2**30:.3g} GiB for Levenberg-Marquardt, "
-            f"more than {MAX_LM_BYTES / 2**30:.0f} GiB (lower n_samples, n_restarts or hidden_f/hidden_g)"
         )
     return out
 

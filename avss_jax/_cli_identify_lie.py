@@ -32,59 +32,16 @@ import numpy as np
 
 from .cli import AtomicDir, UserError
 
-LIE_SCHEMA = {
-    "kind": (str, "lie"),
-    "seed": (int, 0),
-    "data_V": ("floats", [6.0, 12.0, 18.0, 24.0, 30.0, 36.0]),
-    "data_a": ("floats", [0.03, 0.07, 0.11, 0.15]),
-    "data_poles": ("poles", [-75.0, -75.0, -75.0, -75.0]),
-    "data_prefilter": (float, 80.0),
-    "n_train": (int, 8000),
-    "n_test": (int, 8000),
-    "hidden_f": (int, 24),
-    "hidden_g": (int, 12),
-    "depth_f": (int, 1),
-    "depth_g": (int, 1),
-    "max_iter": (int, 200),
-    "n_restarts": (int, 1),
-}
-MAX_ROWS = 200_000
-
 
 def resolve_lie(section: dict) -> dict:
-    """Validate `[identify]` with `kind = "lie"` strictly; `UserError` naming `identify.<key>`."""
-    from .config import ConfigError, _check_poles, _check_value
+    """Validate `[identify]` with `kind = "lie"` strictly (the fields of
+    `nn_lie.LieIdentifySettings`); `UserError` naming `identify.<key>`."""
+    from .nn_lie import LieIdentifySettings
+    from .schema import ConfigError, construct, read
 
-    out = {}
-    for k, v in section.items():
-        if k not in LIE_SCHEMA:
-            raise UserError(
-                f"identify.{k}: unknown key for kind 'lie' (known: {', '.join(sorted(LIE_SCHEMA))})"
-            )
-        try:
-            out[k] = _check_value(f"identify.{k}", LIE_SCHEMA[k][0], v)
-        except ConfigError as e:
-            raise UserError(str(e)) from None
-    for k, (_, default) in LIE_SCHEMA.items():
-        out.setdefault(k, default)
-    for k in ("n_train", "n_test", "hidden_f", "hidden_g", "depth_f", "depth_g", "max_iter", "n_restarts"):
-        if out[k] < 1:
-            raise UserError(f"identify.{k}: must be >= 1, got {out[k]}")
-    for k in ("n_train", "n_test"):
-        if out[k] > MAX_ROWS:
-            raise UserError(f"identify.{k}: at most {MAX_ROWS}, got {out[k]}")
-    if out["max_iter"] > 100_000:
-        raise UserError(f"identify.max_iter: at most 100000, got {out['max_iter']}")
-    if out["seed"] < 0:
-        raise UserError(f"identify.seed: must be >= 0, got {out['seed']}")
-    if out["data_prefilter"] <= 0:
-        raise UserError(f"identify.data_prefilter: must be > 0, got {out['data_prefilter']}")
-    if any(v <= 0 for v in out["data_V"]) or any(v < 0 for v in out["data_a"]):
-        raise UserError("identify.data_V: speeds must be > 0 and heights (data_a) >= 0")
-    if len(out["data_V"]) * len(out["data_a"]) < 2:
-        raise UserError("identify.data_V: need at least 2 scenarios (data_V x data_a) to hold some out")
     try:
-        _check_poles("identify.data_poles", out["data_poles"])
+        out = read(LieIdentifySettings, section, "identify")
+        construct(LieIdentifySettings, "identify", **out)
     except ConfigError as e:
         raise UserError(str(e)) from None
     return out

@@ -38,100 +38,28 @@ import time
 import numpy as np
 
 from .cli import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
-from .config import ConfigError, _check_value, build
-
-_SETTINGS_FLOATS = (
-    "w_model",
-    "model_pole",
-    "w_speed",
-    "s_min",
-    "w_rise",
-    "w_overshoot",
-    "w_guard",
-    "w_saturation",
-    "w_travel",
-    "w_comfort",
-    "w_tyre",
-    "beta",
-    "kappa_rise",
-    "kappa_overshoot",
-    "kappa_guard",
-    "softmax_temperature",
-    "cvar_alpha",
-    "eps_v",
-    "rise_target",
-    "overshoot_target",
-)
-_NONNEG = tuple(k for k in _SETTINGS_FLOATS if k.startswith("w_")) + (
-    "model_pole",
-    "s_min",
-    "rise_target",
-    "overshoot_target",
-)
-TUNE_SCHEMA = {
-    "controller": (str, None),
-    "factors": ("strs", ["pair", "pair"]),
-    "s_max": (float, 0.0),
-    "iterations": (int, 100),
-    "optimizer": (str, "adam"),
-    "learning_rate": (float, 0.1),
-    "clip": (float, 1.0),
-    "aggregate": (str, "mean"),
-    "gradient": (str, "forward"),
-    "segment": (int, 0),
-    "schedule": (str, "cosine"),
-    "patience": (int, 0),
-    "prefilter": (bool, True),
-    "sky": (bool, False),  # fbl_sky: tune its sky gain too (log-parameterised, from its value)
-    "members": (int, 1),
-    "jitter_t_start": (float, 0.005),
-    "jitter_V": (float, 0.01),
-    "validate_members": (int, 8),
-    "seed": (int, 0),
-    "scenarios": ("grid", {}),
-    "holdout": ("grid", {}),
-    **{k: (float, None) for k in _SETTINGS_FLOATS},
-}
-GRID_KEYS = ("V", "a", "ms")
-
-
-def _check(key, kind, value):
-    if kind == "strs":
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(f"{key}: expected a list of strings, got {value!r}")
-        return list(value)
-    if kind == "grid":
-        if not isinstance(value, dict):
-            raise ConfigError(f"{key}: expected a table with keys {', '.join(GRID_KEYS)}")
-        out = {}
-        for k, v in value.items():
-            if k not in GRID_KEYS:
-                raise ConfigError(f"{key}.{k}: unknown key (known: {', '.join(GRID_KEYS)})")
-            vals = _check_value(f"{key}.{k}", "floats", v)
-            if not vals or any(x <= 0 for x in vals):
-                raise ConfigError(f"{key}.{k}: expected a non-empty list of numbers > 0")
-            out[k] = vals
-        return out
-    return _check_value(key, kind, value)
+from .config import ConfigError
+from .schema import construct, keys_of, read
 
 
 def resolve_tune(cfg: dict) -> dict:
-    """Validate `cfg["tune"]` strictly and fill in defaults. Raises `ConfigError` naming
-    `tune.<key>`."""
-    from .poles import FACTORS
-    from .tune import AGGREGATES, OPTIMIZERS, SCHEDULES
+    """Validate `cfg["tune"]` strictly and fill in defaults: the keys of `TuneConfig` and of
+    `TuneSettings` (one table). Raises `ConfigError` naming `tune.<key>`."""
+    from .tune import TuneConfig, TuneSettings
 
     raw = cfg.get("tune", {})
     if not isinstance(raw, dict):
         raise ConfigError("tune: expected a table")
+    known = {**keys_of(TuneConfig), **keys_of(TuneSettings)}
+    for k in raw:
+        if k not in known:
+            raise ConfigError(f"tune.{k}: unknown key (known: {', '.join(sorted(known))})")
+    parts = [(cls, {k: v for k, v in raw.items() if k in keys_of(cls)}) for cls in (TuneConfig, TuneSettings)]
     t = {}
-    for k, v in raw.items():
-        if k not in TUNE_SCHEMA:
-            raise ConfigError(f"tune.{k}: unknown key (known: {', '.join(sorted(TUNE_SCHEMA))})")
-        t[k] = _check(f"tune.{k}", TUNE_SCHEMA[k][0], v)
-    for k, (_, default) in TUNE_SCHEMA.items():
-        if k not in t and default is not None:
-            t[k] = copy.deepcopy(default)
+    for cls, given in parts:
+        values = read(cls, given, "tune")
+        construct(cls, "tune", **copy.deepcopy(values))  # its __check_init__ validates
+        t.update(values)
     fbls = [c for c in cfg["controllers"] if c["kind"] in ("fbl", "fbl_sky")]
     if "controller" not in t:
         if len(fbls) != 1:
@@ -146,38 +74,6 @@ def resolve_tune(cfg: dict) -> dict:
         raise ConfigError(
             f"tune.sky: the starting sky gain must be > 0 (log-parameterised), got {kind['sky']}"
         )
-    if not t["factors"] or any(f not in FACTORS for f in t["factors"]):
-        raise ConfigError(f"tune.factors: each must be one of {', '.join(FACTORS)}")
-    if sum(1 if f == "real" else 2 for f in t["factors"]) != 4:
-        raise ConfigError(f"tune.factors: must give 4 poles (relative degree 4), got {t['factors']}")
-    if t["s_max"] < 0:
-        raise ConfigError(f"tune.s_max: must be >= 0, got {t['s_max']}")
-    if t["iterations"] < 0:
-        raise ConfigError(f"tune.iterations: must be >= 0, got {t['iterations']}")
-    if t["optimizer"] not in OPTIMIZERS:
-        raise ConfigError(f"tune.optimizer: must be one of {', '.join(OPTIMIZERS)}")
-    if not t["learning_rate"] > 0:
-        raise ConfigError(f"tune.learning_rate: must be > 0, got {t['learning_rate']}")
-    if t["aggregate"] not in AGGREGATES:
-        raise ConfigError(f"tune.aggregate: must be one of {', '.join(AGGREGATES)}")
-    if t["gradient"] not in ("forward", "reverse"):
-        raise ConfigError("tune.gradient: must be 'forward' or 'reverse'")
-    for k in ("segment", "patience", "seed"):
-        if t[k] < 0:
-            raise ConfigError(f"tune.{k}: must be >= 0, got {t[k]}")
-    for k in ("members", "validate_members"):
-        if not 0 <= t[k] <= 64 or (k == "members" and t[k] < 1):
-            raise ConfigError(f"tune.{k}: must be in {0 if k != 'members' else 1}..64, got {t[k]}")
-    for k in ("jitter_t_start", "jitter_V", "clip"):
-        if t[k] < 0:
-            raise ConfigError(f"tune.{k}: must be >= 0, got {t[k]}")
-    if t["schedule"] not in SCHEDULES:
-        raise ConfigError(f"tune.schedule: must be one of {', '.join(SCHEDULES)}")
-    for k in _SETTINGS_FLOATS:
-        if k in t and (t[k] < 0 if k in _NONNEG else t[k] <= 0):
-            raise ConfigError(f"tune.{k}: must be {'>= 0' if k in _NONNEG else '> 0'}")
-    if "cvar_alpha" in t and t["cvar_alpha"] > 1:
-        raise ConfigError(f"tune.cvar_alpha: must be in (0, 1], got {t['cvar_alpha']}")
     uses_road = any(k in g for g in (t["scenarios"], t["holdout"]) for k in ("V", "a"))
     if uses_road and cfg["road"]["kind"] != "bump":
         raise ConfigError("tune.scenarios: V and a need road.kind = 'bump'")
@@ -234,18 +130,11 @@ def run(args) -> int:
         validate,
     )
 
-    cfg = read_config(args.config, args.set)
+    cfg, scen = read_config(args.config, args.set, scenario=True)
     t = resolve_tune(cfg)
-    scen = build(cfg)
-    cdict = next(c for c in cfg["controllers"] if c["name"] == t["controller"])
     ctrl = scen.controllers[t["controller"]]
     param = PoleParam(tuple(t["factors"]), s_max=t["s_max"] or None, Ts=scen.sim.Ts)
-    settings = TuneSettings(
-        **{k: t[k] for k in _SETTINGS_FLOATS if k in t},
-        aggregate=t["aggregate"],
-        gradient=t["gradient"],
-        segment=t["segment"],
-    )
+    settings = TuneSettings(**{k: t[k] for k in keys_of(TuneSettings)})
     plants, roads, rows = make_scenarios(scen.plant, scen.road, **t["scenarios"])
     members = t["members"]
     jp, jr = jitter(plants, roads, members, t["jitter_t_start"], t["jitter_V"], t["seed"])
@@ -253,7 +142,7 @@ def run(args) -> int:
         param, ctrl, jp, jr, scen.reference, scen.sim, scen.metrics, t["prefilter"], members, t["sky"]
     )
     try:
-        theta0 = problem.theta0(cdict["poles"])
+        theta0 = problem.theta0()
     except ValueError as e:
         raise ConfigError(f"tune.factors: the starting poles do not fit: {e}") from None
     validation = None

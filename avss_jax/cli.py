@@ -32,7 +32,7 @@ import tomllib
 import numpy as np
 import tomli_w
 
-from .config import ConfigError, absolutize_paths, apply_set, build, resolve
+from .config import ConfigError, absolutize_paths, apply_set, resolve_build
 
 
 class UserError(Exception):
@@ -43,8 +43,9 @@ class Terminated(BaseException):
     """Raised in the main thread by SIGTERM/SIGHUP, so that `with` blocks clean up as for SIGINT."""
 
 
-def read_config(path: str, sets: list[str] | None = None) -> dict:
+def read_config(path: str, sets: list[str] | None = None, *, scenario: bool = False):
     """Read a TOML config, apply `--set` overrides and validate it (`ConfigError`/`UserError`).
+    With `scenario = True`, return `(cfg, Scenario)`: the scenario that validation built.
 
     Relative paths in the file (e.g. `controllers.NAME.model_file`) are taken relative to the
     config file's folder; relative paths given by `--set` relative to the working directory. The
@@ -64,7 +65,8 @@ def read_config(path: str, sets: list[str] | None = None) -> dict:
     raw = absolutize_paths(raw, os.path.dirname(os.path.abspath(path)))
     for s in sets or []:
         raw = apply_set(raw, s, _parse_value)
-    return resolve(absolutize_paths(raw, os.getcwd()))
+    cfg, scen = resolve_build(absolutize_paths(raw, os.getcwd()))
+    return (cfg, scen) if scenario else cfg
 
 
 def _parse_value(text: str):
@@ -295,8 +297,7 @@ def cmd_run(args) -> int:
     step_metrics = jax.jit(step_metrics)  # one cached executable, not ~400 eager ops (issue 15)
 
     sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
-    cfg = read_config(args.config, sets)
-    scen = build(cfg)
+    cfg, scen = read_config(args.config, sets, scenario=True)
     ens = cfg["ensemble"]
     members = perturb(scen.plant, ens["n"], ens["rel"], ens["seed"]) if ens["n"] > 0 else None
     results = {}

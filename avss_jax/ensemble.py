@@ -27,10 +27,30 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .metrics import MetricSettings, compute_metrics
-from .params import PlantParams
+from .params import ParameterError, PlantParams
 from .reference import StepSequence
 from .roads import AbstractRoad
 from .simulate import Simulator, simulate
+
+MAX_ENSEMBLE = 1024  # members of `[ensemble]`: one vmapped batch per controller
+
+
+class EnsembleSettings(eqx.Module):
+    """The `[ensemble]` config section (`avss run --ensemble N`): every controller also runs
+    under `n` copies of the plant and initial state perturbed by `rel` (relative, `perturb`)
+    with `seed`, and the metrics report their spread. `n = 0`: no ensemble."""
+
+    n: int = 0
+    rel: float = 1e-9
+    seed: int = 0
+
+    def __check_init__(self):
+        if not 0 <= self.n <= MAX_ENSEMBLE:
+            raise ParameterError("n", f"must be in 0..{MAX_ENSEMBLE}, got {self.n}")
+        if not 0 <= self.rel <= 0.1:
+            raise ParameterError("rel", f"must be in [0, 0.1], got {self.rel}")
+        if self.seed < 0:
+            raise ParameterError("seed", f"must be >= 0, got {self.seed}")
 
 
 def perturb(

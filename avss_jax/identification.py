@@ -36,12 +36,13 @@ from .controllers.excited import Excited
 from .controllers.pid import PID
 from .lm import Marq, result_code
 from .nniol import NNIOLModel, make_regressors
-from .params import PlantParams
+from .params import ParameterError, PlantParams
 from .reference import StepSequence
 from .roads import AbstractRoad, Flat
 from .simulate import Simulator, simulate
 
 __all__ = [
+    "IdentifySettings",
     "multilevel_steps",
     "prbs",
     "generate_data",
@@ -53,6 +54,106 @@ __all__ = [
     "identify_solver",
     "run_identification",
 ]
+
+
+MAX_ITER = 100_000  # identify.max_iter
+MAX_LM_BYTES = 4 * 2**30  # the LM Jacobians of all restarts (estimate in `IdentifySettings`)
+
+
+class IdentifySettings(eqx.Module):
+    """The `[identify]` config section of `avss identify` (NNIOL, Table 3; `run_identification`):
+
+    - data: `seed`, `n_samples` (at the model rate `hold x sim.Ts`), the excitation `signal`
+      ("multilevel" or "prbs") of `amplitude` (<= plant.u_max) held `hold_min..hold_max` samples,
+      in a `mode` = "closed" loop (a PID with `base_Kp`, `base_Ti`, `base_Td` tracking a square
+      reference of `ref_amplitude`, `ref_period`) or "open" loop, optionally `with_road`;
+    - model: the regressor orders `n_af, n_bf, n_ag, n_bg`, `delay`, hidden units `hidden_f`,
+      `hidden_g` (eq (43));
+    - training: `max_iter` LM passes, `n_restarts`, `weight_decay`, on `train_fraction` of the data;
+      `corr_lags` of the residual correlation tests.
+    """
+
+    seed: int = 0
+    n_samples: int = 5000
+    hold: int = 1
+    signal: str = "multilevel"
+    amplitude: float = 5e-4
+    hold_min: int = 5
+    hold_max: int = 50
+    mode: str = "closed"
+    with_road: bool = False
+    base_Kp: float = 0.767
+    base_Ti: float = 0.026
+    base_Td: float = 0.0065
+    ref_amplitude: float = 0.02
+    ref_period: float = 0.4
+    train_fraction: float = 0.7
+    n_af: int = 2
+    n_bf: int = 2
+    n_ag: int = 1
+    n_bg: int = 1
+    delay: int = 1
+    hidden_f: int = 5
+    hidden_g: int = 3
+    max_iter: int = 500
+    n_restarts: int = 4
+    weight_decay: float = 0.0
+    corr_lags: int = 25
+
+    def __check_init__(self):
+        from .simulate import MAX_SAMPLES
+
+        def bad(k, msg):
+            raise ParameterError(k, msg)
+
+        for k in (
+            "n_samples", "hold", "hold_min", "hold_max", "n_af", "n_bf", "n_ag", "n_bg", "delay",
+            "hidden_f", "hidden_g", "max_iter", "n_restarts", "corr_lags",
+        ):  # fmt: skip
+            if getattr(self, k) < 1:
+                bad(k, f"must be >= 1, got {getattr(self, k)}")
+        if self.seed < 0:
+            bad("seed", f"must be >= 0, got {self.seed}")
+        if self.max_iter > MAX_ITER:
+            bad("max_iter", f"at most {MAX_ITER}, got {self.max_iter}")
+        if self.n_samples * self.hold > MAX_SAMPLES:
+            bad(
+                "n_samples",
+                f"{self.n_samples} x identify.hold {self.hold} simulated samples, more than the "
+                f"maximum {MAX_SAMPLES} (simulate.MAX_SAMPLES)",
+            )
+        if self.hold_max < self.hold_min:
+            bad("hold_max", f"must be >= identify.hold_min, got {self.hold_max}")
+        if self.signal not in ("multilevel", "prbs"):
+            bad("signal", f"must be 'multilevel' or 'prbs', got {self.signal!r}")
+        if self.mode not in ("closed", "open"):
+            bad("mode", f"must be 'closed' or 'open', got {self.mode!r}")
+        if not self.amplitude > 0:
+            bad("amplitude", f"must be > 0, got {self.amplitude}")
+        if not 0 < self.train_fraction < 1:
+            bad("train_fraction", f"must be in (0, 1), got {self.train_fraction}")
+        for k in ("base_Ti", "ref_period"):
+            if getattr(self, k) <= 0:
+                bad(k, f"must be > 0, got {getattr(self, k)}")
+        for k in ("base_Kp", "base_Td", "ref_amplitude", "weight_decay"):
+            if getattr(self, k) < 0:
+                bad(k, f"must be >= 0, got {getattr(self, k)}")
+        n = self.n_samples
+        lag = max(self.n_af, self.n_ag, self.delay + self.n_bf - 1, self.delay + self.n_bg - 1)
+        if min(self.train_fraction, 1 - self.train_fraction) * n <= lag + self.corr_lags + 2:
+            bad("n_samples", f"{n} is too few for the lags and the split")
+        # LM holds one (rows x parameters) float64 Jacobian per restart, plus its working copies.
+        n_par = (
+            self.hidden_f * (self.n_af + self.n_bf + 1) + 1 + self.hidden_g * (self.n_ag + self.n_bg + 1) + 1
+        )
+        est = 3 * 8 * self.n_restarts * n * self.train_fraction * n_par
+        if est > MAX_LM_BYTES:
+            bad(
+                "n_samples",
+                f"{n} samples x {n_par} parameters x identify.n_restarts {self.n_restarts} need "
+                f"~{est / 2**30:.3g} GiB for Levenberg-Marquardt, more than "
+                f"{MAX_LM_BYTES / 2**30:.0f} GiB (lower n_samples, n_restarts or hidden_f/hidden_g)",
+            )
 
 
 def multilevel_steps(
@@ -289,7 +390,7 @@ def run_identification(
     **Arguments:**
 
     - `plant`: the true plant.
-    - `settings`: the resolved `[identify]` section (`avss_jax._cli_identify.IDENTIFY_SCHEMA`).
+    - `settings`: the resolved `[identify]` section (the fields of `IdentifySettings`).
     - `Ts`: simulation sample time; the model runs at `settings["hold"] * Ts`.
     - `road`: road during data generation (default flat).
     - `key`: PRNG key; data and weights are functions of it alone.

@@ -31,12 +31,14 @@ Conventions (stated once, used everywhere):
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .comfort import weighted_rms
-from .params import PlantParams, _f
+from .params import PlantParams, _f, check_positive
 from .plant import outputs
 from .reference import StepSequence
 
@@ -49,6 +51,12 @@ class MetricSettings(eqx.Module):
     rise_max: Float[Array, ""] = eqx.field(converter=_f, default=0.1)
     overshoot_max: Float[Array, ""] = eqx.field(converter=_f, default=5.0)
     step_window: Float[Array, ""] = eqx.field(converter=_f, default=0.7)
+
+    # `u_max` defaults to `plant.u_max` in a config (`avss_jax.config`)
+    CONTEXT_KEYS: ClassVar[tuple[str, ...]] = ("u_max",)
+
+    def __check_init__(self):
+        check_positive(self, ("y_max", "u_max", "rise_max", "overshoot_max", "step_window"))
 
 
 def performance_index(t, y, y_ref, u, y_max, u_max) -> Float[Array, ""]:

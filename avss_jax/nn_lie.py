@@ -35,9 +35,68 @@ from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .controllers.fbl import lie_derivatives
 from .lm import Marq, RestartsResult, train_restarts
-from .params import PlantParams
+from .params import ParameterError, PlantParams
+from .schema import Poles
 
 __all__ = ["LieStructure", "LieScaling", "LieNetworks", "lie_targets", "fit_lie_networks", "fit_report"]
+
+
+MAX_ROWS = 200_000  # identify.n_train / n_test
+
+
+class LieIdentifySettings(eqx.Module):
+    """The `[identify]` section with `kind = "lie"` (`avss identify`, issue 12): closed-loop data
+    from the exact FBL with `data_poles` and `data_prefilter` on the bumps `data_V x data_a`
+    (every second one held out), `n_train` / `n_test` states drawn, networks of `LieStructure`
+    (`hidden_f`, `hidden_g`, `depth_f`, `depth_g`) trained by `max_iter` LM passes, `n_restarts`."""
+
+    kind: str = "lie"
+    seed: int = 0
+    data_V: tuple[float, ...] = (6.0, 12.0, 18.0, 24.0, 30.0, 36.0)
+    data_a: tuple[float, ...] = (0.03, 0.07, 0.11, 0.15)
+    data_poles: Poles = (-75.0, -75.0, -75.0, -75.0)
+    data_prefilter: float = 80.0
+    n_train: int = 8000
+    n_test: int = 8000
+    hidden_f: int = 24
+    hidden_g: int = 12
+    depth_f: int = 1
+    depth_g: int = 1
+    max_iter: int = 200
+    n_restarts: int = 1
+
+    def __check_init__(self):
+        from . import poles
+
+        for k in (
+            "n_train",
+            "n_test",
+            "hidden_f",
+            "hidden_g",
+            "depth_f",
+            "depth_g",
+            "max_iter",
+            "n_restarts",
+        ):
+            if getattr(self, k) < 1:
+                raise ParameterError(k, f"must be >= 1, got {getattr(self, k)}")
+        for k in ("n_train", "n_test"):
+            if getattr(self, k) > MAX_ROWS:
+                raise ParameterError(k, f"at most {MAX_ROWS}, got {getattr(self, k)}")
+        if self.max_iter > 100_000:
+            raise ParameterError("max_iter", f"at most 100000, got {self.max_iter}")
+        if self.seed < 0:
+            raise ParameterError("seed", f"must be >= 0, got {self.seed}")
+        if self.data_prefilter <= 0:
+            raise ParameterError("data_prefilter", f"must be > 0, got {self.data_prefilter}")
+        if any(v <= 0 for v in self.data_V) or any(v < 0 for v in self.data_a):
+            raise ParameterError("data_V", "speeds must be > 0 and heights (data_a) >= 0")
+        if len(self.data_V) * len(self.data_a) < 2:
+            raise ParameterError("data_V", "need at least 2 scenarios (data_V x data_a) to hold some out")
+        try:
+            poles.check(list(self.data_poles), 4)
+        except ParameterError as e:
+            raise ParameterError("data_poles", e.detail) from None
 
 
 class LieStructure(eqx.Module):

@@ -94,10 +94,6 @@ class PlantParams(eqx.Module):
         """The same plant with the smooth terms of MODEL-NOTES 4 (defaults in this module)."""
         return dataclasses.replace(self, eps_v=eps_v, eps_x6=eps_x6, eps_p=eps_p)
 
-    def exact(self) -> PlantParams:
-        """The same plant with the exact, non-smooth terms as printed (eps = 0)."""
-        return dataclasses.replace(self, eps_v=0.0, eps_x6=0.0, eps_p=0.0)
-
 
 POSITIVE_FIELDS = ("ms", "mu", "kt", "alpha", "gamma", "A", "Ps", "tau", "Kv", "u_max", "x6_max")
 NONNEGATIVE_FIELDS = (
@@ -120,6 +116,12 @@ class ParameterError(ValueError):
     def __init__(self, field: str, message: str):
         super().__init__(message)
         self.field = field
+
+    @property
+    def detail(self) -> str:
+        """The message without its leading `Class.field` (the config layer puts the key there)."""
+        head, _, rest = str(self).partition(" ")
+        return rest if head.endswith(f".{self.field}") else str(self)
 
 
 def check_positive(module: eqx.Module, names) -> None:

@@ -22,10 +22,14 @@ to `z = exp(p Ts)`, so `|z| = exp(Re(p) Ts) < 1`: strictly inside the unit circl
 same speed bound (`|z| > exp(-s_max Ts)`) and the same log-speed scaling. It covers the open unit
 disc off the negative real axis, which is every pole a sampled continuous design can have.
 
-`coefficients` is the explicit map to the monic characteristic polynomial
-`prod (x - p_i) = x^n + c[0] x^(n-1) + ... + c[n-1]` (eq (37); `x = s` or `z`), computed in real
-arithmetic factor by factor (`x + s` and `x^2 - 2 Re(p) x + |p|^2`), so its gradient needs no
-complex autodiff.
+## Poles from a config, in one place (issue 13)
+
+- `to_arrays`: config poles (numbers, or `[re, im]` pairs) to `(re, im)` arrays;
+- `check`: how many, which half plane or disc, conjugate pairs (raises `ParameterError` on the
+  field `poles`, which the config layer reports under the controller's key);
+- `char_poly`: the one map to the monic characteristic polynomial `prod (x - p_i)` (eq (37),
+  `x = s` or `z`), used by FBL, NNFBL and the tuner alike (its gradient through the complex
+  product is what `avss tune` differentiates).
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+
+from .params import ParameterError
 
 FACTORS = ("real", "pair")
 DOMAINS = ("continuous", "discrete")
@@ -114,22 +120,6 @@ class PoleParam(eqx.Module):
         mag = jnp.exp(re * self.Ts)
         return mag * jnp.cos(im * self.Ts), mag * jnp.sin(im * self.Ts)
 
-    def coefficients(self, theta: Float[Array, " n"]) -> Float[Array, " n"]:
-        """`[c_{n-1}, ..., c_0]` of the monic polynomial `prod (x - p_i)` (eq (37), `x` = `s`
-        or `z`), by real factor products. For FBL: `[a3, a2, a1, a0]`."""
-        re, im = self.poles(theta)
-        poly = jnp.ones(1)
-        i = 0
-        for f in self.factors:
-            if f == "real":
-                fac = jnp.stack([jnp.ones(()), -re[i]])
-                i += 1
-            else:
-                fac = jnp.stack([jnp.ones(()), -2 * re[i], re[i] ** 2 + im[i] ** 2])
-                i += 2
-            poly = jnp.convolve(poly, fac)
-        return poly[1:]
-
     def from_poles(self, poles) -> Float[Array, " n"]:
         """The `theta` that gives continuous `poles` (`[(re, im), ...]` or `[re, ...]`), in the
         order of `factors`: a `"pair"` takes the next two entries, which must be a conjugate
@@ -168,6 +158,47 @@ class PoleParam(eqx.Module):
         return [float(r) if i_ == 0 else [float(r), float(i_)] for r, i_ in zip(re, im)]
 
 
-def numpy_coefficients(re, im) -> np.ndarray:
-    """`numpy.poly` of the poles `re + j im` without the leading 1, real part (for checks)."""
-    return np.real(np.poly(np.asarray(re) + 1j * np.asarray(im)))[1:]
+def to_arrays(poles) -> tuple[Array, Array]:
+    """`[(re, im), ...]` or `[re, ...]` (real poles) to `(poles_re, poles_im)` arrays."""
+    re, im = [], []
+    for p in poles:
+        if isinstance(p, (list, tuple)):
+            re.append(float(p[0]))
+            im.append(float(p[1]))
+        else:
+            re.append(float(p))
+            im.append(0.0)
+    return jnp.asarray(re), jnp.asarray(im)
+
+
+def check(poles, n: int | None = None, domain: str = "continuous") -> None:
+    """Raise `ParameterError("poles", ...)` unless `poles` (config form) are `n` poles (any
+    number >= 1 if `None`) in the open left half plane (`"continuous"`) or inside the unit circle
+    (`"discrete"`), complex ones in conjugate pairs."""
+    if domain not in DOMAINS:
+        raise ParameterError("poles_domain", f"must be one of {', '.join(DOMAINS)}, got {domain!r}")
+    if n is not None and len(poles) != n:
+        raise ParameterError("poles", f"relative degree {n} needs exactly {n} poles, got {len(poles)}")
+    if not poles:
+        raise ParameterError("poles", "need at least one pole")
+    re, im = (np.asarray(v) for v in to_arrays(poles))
+    z = re + 1j * im
+    if domain == "continuous" and np.any(re >= 0):
+        raise ParameterError("poles", f"continuous poles must lie in the open left half plane, got {poles}")
+    if domain == "discrete" and np.any(np.abs(z) >= 1):
+        raise ParameterError("poles", f"discrete poles must lie inside the unit circle, got {poles}")
+    z = np.sort_complex(z)
+    if not np.allclose(np.sort_complex(np.conj(z)), z, rtol=0, atol=1e-12 * (1 + np.abs(z).max())):
+        raise ParameterError("poles", f"complex poles must come in conjugate pairs, got {poles}")
+
+
+def char_poly(poles: Float[Array, " n"] | jax.Array) -> Float[Array, " n"]:
+    """Coefficients `[a_{n-1}, ..., a_0]` of `prod (x - p_i)` (monic; eq (37)), real part.
+    Poles may be complex (conjugate pairs give real coefficients).
+    """
+    c = jnp.ones((1,), dtype=jnp.result_type(poles, jnp.complex64))
+    for i in range(poles.shape[0]):
+        c = jnp.concatenate([c, jnp.zeros(1, c.dtype)]) - poles[i] * jnp.concatenate(
+            [jnp.zeros(1, c.dtype), c]
+        )
+    return jnp.real(c[1:])

@@ -14,11 +14,12 @@ up to the 4th, eq (41), so state-feedback controllers pass the steps through `Pr
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .params import _f
+from .params import ParameterError, _f
+from .poles import char_poly
 
 DEFAULT_STEP_TIMES = (0.5, 3.5, 4.5)
 DEFAULT_STEP_LEVELS = (0.02, 0.0, -0.02)
@@ -31,23 +32,20 @@ class StepSequence(eqx.Module):
     times: Float[Array, " k"] = eqx.field(converter=_f, default=DEFAULT_STEP_TIMES)
     levels: Float[Array, " k"] = eqx.field(converter=_f, default=DEFAULT_STEP_LEVELS)
 
+    def __check_init__(self):
+        try:
+            times, levels = np.asarray(self.times), np.asarray(self.levels)
+        except Exception:  # traced: checked where concrete
+            return
+        if times.shape != levels.shape or times.size == 0:
+            raise ParameterError("levels", "need one level per entry of reference.times")
+        if np.any(np.diff(times) <= 0) or times[0] < 0:
+            raise ParameterError("times", f"must be increasing and >= 0, got {times.tolist()}")
+
     def __call__(self, t: ArrayLike) -> Float[Array, ""]:
         idx = jnp.sum(jnp.asarray(t) >= self.times - 1e-12)
         padded = jnp.concatenate([jnp.zeros(1, self.levels.dtype), self.levels])
         return padded[idx]
-
-
-def char_poly(poles: Float[Array, " n"] | jax.Array) -> Float[Array, " n"]:
-    """Coefficients `[a_{n-1}, ..., a_0]` of `prod (s - p_i)` (monic; eq (37)), real part.
-
-    Poles may be complex (conjugate pairs give real coefficients).
-    """
-    c = jnp.ones((1,), dtype=jnp.result_type(poles, jnp.complex64))
-    for i in range(poles.shape[0]):
-        c = jnp.concatenate([c, jnp.zeros(1, c.dtype)]) - poles[i] * jnp.concatenate(
-            [jnp.zeros(1, c.dtype), c]
-        )
-    return jnp.real(c[1:])
 
 
 class Prefilter(eqx.Module):

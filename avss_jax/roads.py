@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
-from .params import _f, check_nonnegative, check_positive
+from .params import ParameterError, _f, check_nonnegative, check_positive
 
 __all__ = [
     "AbstractRoad",
@@ -21,6 +21,7 @@ __all__ = [
     "Step",
     "Sine",
     "ISO8608",
+    "ISO8608Road",
     "ISO8608_CLASSES",
     "GD0_MAX",
     "iso8608_class_of",
@@ -110,6 +111,50 @@ def iso8608_class_of(Gd0: float) -> str | None:
 N0 = 0.1  # ISO 8608 reference spatial frequency (cycle/m)
 
 
+MAX_ISO_TERMS = 10_000  # road.n_terms: every solver stage sums them
+
+
+class ISO8608Road(eqx.Module):
+    """The `[road]` keys of kind `iso8608`: what `ISO8608.make` takes, with its defaults; the
+    phases come from `seed`. `build()` makes the road."""
+
+    road_class: str = "C"
+    # issue 17: the roughness Gd(n0) in m^3, traced (a sweep axis); given, it replaces the
+    # class's geometric mean (the class then names only the default)
+    Gd0: float | None = None
+    V: float = 30.0
+    seed: int = 0
+    n_terms: int = 200
+    t_fade: float = 0.5
+
+    def __check_init__(self):
+        if self.road_class not in ISO8608_CLASSES:
+            raise ParameterError("road_class", f"must be one of A-H, got {self.road_class!r}")
+        if not 2 <= self.n_terms <= MAX_ISO_TERMS:
+            raise ParameterError("n_terms", f"must be in 2..{MAX_ISO_TERMS}, got {self.n_terms}")
+        if self.seed < 0:
+            raise ParameterError("seed", f"must be >= 0, got {self.seed}")
+        if self.t_fade < 0:
+            raise ParameterError("t_fade", f"must be >= 0, got {self.t_fade}")
+        if self.Gd0 is not None and not 0 < self.Gd0 <= GD0_MAX:
+            raise ParameterError(
+                "Gd0",
+                f"must be in (0, {GD0_MAX:g}] m^3 (ISO 8608 class means: A 1.6e-05, B 6.4e-05, "
+                f"C 0.000256, D 0.001024, ... H 0.262), got {self.Gd0!r}",
+            )
+        check_positive(self, ("V",))
+
+    def build(self) -> ISO8608:
+        return ISO8608.make(
+            self.road_class,
+            self.V,
+            key=jax.random.key(self.seed),
+            n_terms=self.n_terms,
+            t_fade=self.t_fade,
+            Gd0=self.Gd0,
+        )
+
+
 class ISO8608(AbstractRoad):
     """A random road of ISO 8608 class A-H at speed V, as a closed-form sum of sinusoids.
 
@@ -134,7 +179,7 @@ class ISO8608(AbstractRoad):
     n: Float[Array, " k"]
     band: Float[Array, " k"]  # b_i (cycle/m): line i's variance is Gd0 * band_i
     phase: Float[Array, " k"]
-    t_fade: Float[Array, ""] = eqx.field(converter=_f, default=0.5)
+    t_fade: Float[Array, ""] = eqx.field(converter=_f, default=ISO8608Road.t_fade)
 
     def __check_init__(self):
         check_nonnegative(self, ("t_fade",))
@@ -142,16 +187,18 @@ class ISO8608(AbstractRoad):
     @classmethod
     def make(
         cls,
-        road_class: str = "C",
-        V: float = 30.0,
+        road_class: str = ISO8608Road.road_class,
+        V: float = ISO8608Road.V,
         *,
         key: PRNGKeyArray,
-        n_terms: int = 200,
+        n_terms: int = ISO8608Road.n_terms,
         n_min: float = 0.011,
         n_max: float = 2.83,
-        t_fade: float = 0.5,
+        t_fade: float = ISO8608Road.t_fade,
         Gd0: float | None = None,
     ) -> ISO8608:
+        """The road of class `road_class` (or roughness `Gd0`, m^3) at speed `V` (m/s), phases
+        from `key`, `n_terms` lines over `[n_min, n_max]` cycle/m, faded in over `t_fade` s."""
         if road_class not in ISO8608_CLASSES:
             raise ValueError(f"road class must be one of A-H, got {road_class!r}")
         if Gd0 is not None and not 0 < Gd0 <= GD0_MAX:

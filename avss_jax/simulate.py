@@ -21,7 +21,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .controllers import AbstractController, Measurement
-from .params import PlantParams, _f
+from .params import ParameterError, PlantParams, _f, check_positive
 from .plant import travel, vector_field
 from .reference import StepSequence
 from .roads import AbstractRoad
@@ -71,6 +71,13 @@ SOLVERS = {
 ADAPTIVE_ONLY = ("kvaerno5",)
 
 
+# Bounds on what a run may ask for (issue 14), each stated once. A trajectory holds about
+# 11 float64 values per sample (x, y, u, w, y_ref, t): 1e6 samples are ~88 MB per controller.
+MAX_SAMPLES = 1_000_000  # sim.t_final / sim.Ts (and identify.n_samples x identify.hold)
+MAX_N_SUB = 1000  # solver steps per sample
+MAX_SOLVER_STEPS = 100_000_000  # samples x n_sub, ~100 s of RK4 for one trajectory
+
+
 class Simulator(eqx.Module):
     """Settings of a closed-loop run (the `[sim]` config section).
 
@@ -92,23 +99,46 @@ class Simulator(eqx.Module):
     adaptive: bool = eqx.field(static=True, default=False)
     rtol: float = eqx.field(static=True, default=1e-8)
     atol: float = eqx.field(static=True, default=1e-10)
-    max_steps: int = eqx.field(static=True, default=4096)
+    max_steps: int = eqx.field(static=True, default=4096, metadata={"config": False})
     travel_limit: Float[Array, ""] = eqx.field(converter=_f, default=0.1)
 
     def __check_init__(self):
-        if not (self.t_final > 0 and self.Ts > 0 and self.t_final >= self.Ts):
-            raise ValueError(f"sim: need t_final >= Ts > 0, got t_final={self.t_final}, Ts={self.Ts}")
+        def bad(field, msg):
+            raise ParameterError(field, f"Simulator.{field} {msg}")
+
+        if not self.Ts > 0:
+            bad("Ts", f"must be > 0, got {self.Ts}")
+        if not self.t_final >= self.Ts:
+            bad("t_final", f"must be >= sim.Ts, got {self.t_final}")
         if self.solver not in SOLVERS:
-            raise ValueError(f"sim.solver must be one of {sorted(SOLVERS)}, got {self.solver!r}")
+            bad("solver", f"must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if self.solver in ADAPTIVE_ONLY and not self.adaptive:
+            bad("solver", f"{self.solver} needs sim.adaptive = true")
         if self.n_sub < 1:
-            raise ValueError(f"sim.n_sub must be >= 1, got {self.n_sub}")
+            bad("n_sub", f"must be >= 1, got {self.n_sub}")
+        if self.n_sub > MAX_N_SUB:
+            bad("n_sub", f"at most {MAX_N_SUB} solver steps per sample, got {self.n_sub}")
+        n = self.t_final / self.Ts
+        if not n <= MAX_SAMPLES:
+            bad(
+                "t_final",
+                f"sim.t_final / sim.Ts = {self.t_final:g} s / {self.Ts:g} s = {n:.3g} samples, more "
+                f"than the maximum {MAX_SAMPLES} (~{MAX_SAMPLES * 88 // 10**6} MB per trajectory)",
+            )
+        if round(n) * self.n_sub > MAX_SOLVER_STEPS:
+            bad(
+                "n_sub",
+                f"{round(n)} samples x {self.n_sub} = {round(n) * self.n_sub:.3g} solver steps, more "
+                f"than the maximum {MAX_SOLVER_STEPS:.0e}",
+            )
+        for k in ("rtol", "atol"):
+            if not getattr(self, k) > 0:
+                bad(k, f"must be > 0, got {getattr(self, k)}")
+        check_positive(self, ("travel_limit",))
 
     @property
     def n_steps(self) -> int:
         return int(round(self.t_final / self.Ts))
-
-    def times(self) -> Float[Array, " n"]:
-        return jnp.arange(self.n_steps) * self.Ts
 
 
 class Solution(eqx.Module):

@@ -62,7 +62,7 @@ from .controllers.fbl_sky import SkyFBL, sky_lie_derivatives
 from .ensemble import perturb
 from .experiment import evaluate
 from .metrics import MetricSettings, compute_metrics, performance_index, step_metrics
-from .params import PlantParams
+from .params import ParameterError, PlantParams
 from .plant import outputs
 from .poles import PoleParam
 from .reference import Prefilter, StepSequence
@@ -71,6 +71,9 @@ from .simulate import Simulator, Solution, initial_carry, loop_body, scan_inputs
 
 AGGREGATES = ("mean", "softmax", "cvar")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
+
+
+_NONNEG_SETTINGS = ("model_pole", "s_min", "rise_target", "overshoot_target")
 
 
 class TuneSettings(eqx.Module):
@@ -141,6 +144,25 @@ class TuneSettings(eqx.Module):
     segment: int = eqx.field(static=True, default=0)
     rise_target: float = 0.0
     overshoot_target: float = 0.0
+
+    def __check_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or f.name == "segment":
+                continue
+            nonneg = f.name.startswith("w_") or f.name in _NONNEG_SETTINGS
+            if v < 0 if nonneg else v <= 0:
+                raise ParameterError(f.name, f"must be {'>= 0' if nonneg else '> 0'}, got {v}")
+        if self.cvar_alpha > 1:
+            raise ParameterError("cvar_alpha", f"must be in (0, 1], got {self.cvar_alpha}")
+        if self.aggregate not in AGGREGATES:
+            raise ParameterError(
+                "aggregate", f"must be one of {', '.join(AGGREGATES)}, got {self.aggregate!r}"
+            )
+        if self.gradient not in ("forward", "reverse"):
+            raise ParameterError("gradient", f"must be 'forward' or 'reverse', got {self.gradient!r}")
+        if self.segment < 0:
+            raise ParameterError("segment", f"must be >= 0, got {self.segment}")
 
     @property
     def comfort_active(self) -> bool:
@@ -260,9 +282,12 @@ class Problem(eqx.Module):
     def n_params(self) -> int:
         return self.param.n_params + int(self.tune_prefilter) + int(self.tune_sky)
 
-    def theta0(self, poles) -> np.ndarray:
-        """`theta` of `poles`, the controller's prefilter pole (if tuned) and its sky gain (if
-        tuned; it must be > 0)."""
+    def theta0(self, poles=None) -> np.ndarray:
+        """`theta` of `poles` (default: the controller's own), the controller's prefilter pole
+        (if tuned) and its sky gain (if tuned; it must be > 0)."""
+        if poles is None:
+            c = self.controller
+            poles = [(float(r), float(i)) for r, i in zip(np.asarray(c.poles_re), np.asarray(c.poles_im))]
         th = list(np.asarray(self.param.from_poles(poles)))
         if self.tune_prefilter:
             th.append(math.log(float(self.controller.prefilter.pole)))
@@ -677,3 +702,78 @@ def tune(
         if i < iterations:  # the last pass only scores the final iterate
             theta, state = new, new_state
     return TuneResult(np.asarray(theta0), np.asarray(best), history, best_i, best_v, stopped)
+
+
+# -- the `[tune]` config section ------------------------------------------------------------------
+
+
+class ScenarioGrid(eqx.Module):
+    """`[tune.scenarios]` / `[tune.holdout]`: the grid `V x a x ms` of `make_scenarios` (each a
+    list of values > 0; absent: the config's own value)."""
+
+    V: tuple[float, ...] | None = None
+    a: tuple[float, ...] | None = None
+    ms: tuple[float, ...] | None = None
+
+    def __check_init__(self):
+        for k in ("V", "a", "ms"):
+            v = getattr(self, k)
+            if v is not None and (not v or any(x <= 0 for x in v)):
+                raise ParameterError(k, "expected a non-empty list of numbers > 0")
+
+
+class TuneConfig(eqx.Module):
+    """The `[tune]` keys of `avss tune` besides the objective's own (`TuneSettings`, whose fields
+    are keys of the same table):
+
+    - `controller`: the `fbl` or `fbl_sky` controller to tune (default: the only one);
+    - `factors`, `s_max`: the `PoleParam` of the poles (its start: the controller's poles);
+    - `iterations`, `optimizer`, `learning_rate`, `clip`, `schedule` (`make_optimizer`),
+      `patience` (`tune`'s stopping rule, 0: none);
+    - `prefilter`, `sky`: tune the prefilter pole / the `fbl_sky` gain too;
+    - `members`, `jitter_t_start`, `jitter_V`, `seed`: the objective's jittered ensemble (`jitter`);
+    - `validate_members`: the exact-plant validation ensemble (`Validation`, seed `seed + 1`);
+    - `scenarios`, `holdout`: the tuning and held-out grids.
+    """
+
+    controller: str | None = None
+    factors: tuple[str, ...] = ("pair", "pair")
+    s_max: float = 0.0
+    iterations: int = 100
+    optimizer: str = "adam"
+    learning_rate: float = 0.1
+    clip: float = 1.0
+    schedule: str = "cosine"
+    patience: int = 0
+    prefilter: bool = True
+    sky: bool = False  # fbl_sky: tune its sky gain too (log-parameterised, from its value)
+    members: int = 1
+    jitter_t_start: float = 0.005
+    jitter_V: float = 0.01
+    validate_members: int = 8
+    seed: int = 0
+    scenarios: ScenarioGrid = ScenarioGrid()
+    holdout: ScenarioGrid = ScenarioGrid()
+
+    def __check_init__(self):
+        from .poles import FACTORS
+
+        if not self.factors or any(f not in FACTORS for f in self.factors):
+            raise ParameterError("factors", f"each must be one of {', '.join(FACTORS)}")
+        if sum(1 if f == "real" else 2 for f in self.factors) != 4:
+            raise ParameterError(
+                "factors", f"must give 4 poles (relative degree 4), got {list(self.factors)}"
+            )
+        if self.optimizer not in OPTIMIZERS:
+            raise ParameterError("optimizer", f"must be one of {', '.join(OPTIMIZERS)}")
+        if self.schedule not in SCHEDULES:
+            raise ParameterError("schedule", f"must be one of {', '.join(SCHEDULES)}")
+        if not self.learning_rate > 0:
+            raise ParameterError("learning_rate", f"must be > 0, got {self.learning_rate}")
+        for k in ("s_max", "iterations", "patience", "seed", "jitter_t_start", "jitter_V", "clip"):
+            if getattr(self, k) < 0:
+                raise ParameterError(k, f"must be >= 0, got {getattr(self, k)}")
+        if not 1 <= self.members <= 64:
+            raise ParameterError("members", f"must be in 1..64, got {self.members}")
+        if not 0 <= self.validate_members <= 64:
+            raise ParameterError("validate_members", f"must be in 0..64, got {self.validate_members}")

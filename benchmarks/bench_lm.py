@@ -25,8 +25,7 @@ import jax.random as jr
 import numpy as np
 import scipy.optimize
 
-from avss_jax._cli_identify import IDENTIFY_SCHEMA
-from avss_jax.identification import decimate, excitation_signal, generate_data, split
+from avss_jax.identification import IdentifySettings, decimate, excitation_signal, generate_data, split
 from avss_jax.lm import Marq, levenberg_marquardt
 from avss_jax.nniol import (
     NNIOLModel,
@@ -38,12 +37,13 @@ from avss_jax.nniol import (
 )
 from avss_jax.params import PlantParams
 from avss_jax.reference import StepSequence
+from avss_jax.schema import keys_of
 
 from . import target, timed
 
 
 def _data(n: int):
-    s = {k: v for k, (_, v) in IDENTIFY_SCHEMA.items()}
+    s = {k: key.default for k, key in keys_of(IdentifySettings).items()}
     plant = PlantParams(Kv=1.0, u_max=1e-3, x6_max=1e-3)
     k_exc, k_ref = jr.split(jr.PRNGKey(0))
     exc = excitation_signal(k_exc, s, n)

@@ -59,6 +59,9 @@ class Replay(AbstractController):
     def step(self, state, t, measurement, reference):
         return self.u[jnp.minimum(state, self.u.shape[0] - 1)], state + 1
 
+    def counters(self, state):
+        return {}
+
 
 # ---------------------------------------------------------------- NumPy / SciPy implementations
 

@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 
 from avss_jax import identification as idf
-from avss_jax._cli_identify import IDENTIFY_SCHEMA, resolve_identify
+from avss_jax._cli_identify import resolve_identify
 from avss_jax.cli import main
+from avss_jax.identification import IdentifySettings
 from avss_jax.params import PlantParams
+from avss_jax.schema import keys_of
 
 PLANT = PlantParams(Kv=1.0, u_max=1e-3, x6_max=1e-3)
-TINY = {k: v for k, (_, v) in IDENTIFY_SCHEMA.items()} | {
+TINY = {k: key.default for k, key in keys_of(IdentifySettings).items()} | {
     "n_samples": 300,
     "max_iter": 15,
     "n_restarts": 2,

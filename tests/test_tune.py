@@ -17,7 +17,7 @@ import pytest
 from avss_jax import cli
 from avss_jax.config import build, resolve
 from avss_jax.controllers.fbl import PAPER_POLES
-from avss_jax.poles import PoleParam, numpy_coefficients
+from avss_jax.poles import PoleParam, char_poly
 from avss_jax.simulate import simulate
 from avss_jax.tune import (
     Problem,
@@ -55,10 +55,14 @@ def test_poles_stay_stable_for_any_theta(factors, s_max):
                 assert np.all(mag < 1)
                 if s_max is not None:
                     assert np.all(mag > np.exp(-s_max * 1e-3) * (1 - 1e-12))
-            # the explicit coefficient map against numpy.poly, and conjugate symmetry
-            c = np.asarray(jax.vmap(param.coefficients)(theta))
+            # the one pole-to-polynomial map (poles.char_poly) against numpy.poly: real
+            # coefficients (conjugate pairs) for every theta
             for k in range(0, 64, 7):
-                np.testing.assert_allclose(c[k], numpy_coefficients(re[k], im[k]), rtol=1e-10, atol=1e-14)
+                z = re[k] + 1j * im[k]
+                np.testing.assert_allclose(
+                    np.asarray(char_poly(jnp.asarray(z))), np.real(np.poly(z))[1:], rtol=1e-10, atol=1e-14
+                )
+                np.testing.assert_allclose(np.imag(np.poly(z)), 0.0, atol=1e-12 * np.abs(np.poly(z)).max())
 
 
 def test_from_poles_round_trip_and_fbl_coefficients():
@@ -75,11 +79,12 @@ def test_from_poles_round_trip_and_fbl_coefficients():
         reals.from_poles([-60.0, -250.0, [-50.0, 20.0], [-50.0, -20.0]])  # breaks s_max
     with pytest.raises(ValueError):
         param.from_poles([-1.0, -2.0, -3.0, -3.0])  # not a conjugate pair
-    # the FBL's own polynomial (complex char_poly) agrees with the explicit real map
+    # the FBL's polynomial is that of the tuned poles (numpy.poly as the oracle)
     sc = build(resolve({"controllers": [{"name": "fbl", "kind": "fbl"}]}))
     th = jnp.asarray([1.3, 0.4, 4.0, -0.2])
     ctrl = with_poles(sc.controllers["fbl"], param, th)
-    np.testing.assert_allclose(ctrl.coeffs, param.coefficients(th), rtol=1e-12)
+    re, im = (np.asarray(v) for v in param.poles(th))
+    np.testing.assert_allclose(ctrl.coeffs, np.real(np.poly(re + 1j * im))[1:], rtol=1e-12)
 
 
 def _short_problem(factors=("pair", "pair")):

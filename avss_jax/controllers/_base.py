@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import abc
+import dataclasses
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -48,9 +51,10 @@ class AbstractController(eqx.Module):
     ) -> tuple[Float[Array, ""], PyTree[Array]]:
         """One sample: the input `u(t_k)` and the next state."""
 
+    @abc.abstractmethod
     def counters(self, state: PyTree[Array]) -> dict[str, Array]:
-        """Counts of guard and saturation activity in a final state (name -> count)."""
-        return {}
+        """Counts of guard and saturation activity in a final state (name -> count; `{}` for a
+        controller without guards)."""
 
     def acting_on(self, plant: PlantParams) -> PlantParams:
         """The plant this controller runs: `plant` itself, unless the controller changes the
@@ -66,3 +70,38 @@ class OpenLoop(AbstractController):
 
     def step(self, state, t, measurement, reference):
         return jnp.zeros_like(measurement.y), state
+
+    def counters(self, state):
+        return {}
+
+
+@dataclasses.dataclass(frozen=True)
+class BuildContext:
+    """What a controller's config needs from the rest of the scenario (`avss_jax.config`).
+
+    - `model`: the design model (`[plant]` smoothed, overridden by `[model]`);
+    - `u_max`: `plant.u_max`, the input limit of a controller that does not set its own;
+    - `Ts`: the loop's sample time `sim.Ts` (s);
+    - `load(kind, key, path)`: reads a model file (`kind` "nniol" or "lie") and returns
+      `(model, Ts_model)`, raising `ConfigError` naming `key`. The CLI edge supplies it
+      (`avss_jax.model_files.load`); the core does no file I/O.
+    """
+
+    model: PlantParams
+    u_max: float
+    Ts: float
+    load: Callable[[str, str, str], tuple[Any, float | None]]
+
+
+class AbstractControllerConfig(eqx.Module):
+    """The `[[controllers]]` keys of a controller kind whose keys are not the controller's own
+    fields: its fields are the keys (`avss_jax.schema`), `__check_init__` validates them and
+    `build` makes the controller. (A controller whose fields *are* its keys, such as `PID`, is
+    its own config class.) Keys named in `CONTEXT_KEYS` default to the `BuildContext`'s value.
+    """
+
+    CONTEXT_KEYS: ClassVar[tuple[str, ...]] = ("u_max",)
+
+    @abc.abstractmethod
+    def build(self, ctx: BuildContext) -> AbstractController:
+        """The controller, for the scenario described by `ctx`."""

@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import abc
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..params import PlantParams, _f, check_nonnegative
+from .. import poles as _poles
+from ..params import ParameterError, PlantParams, _f, check_nonnegative, check_positive
 from ..plant import drift, input_vector, travel
+from ..poles import to_arrays as poles_to_arrays  # noqa: F401  (the one parser, avss_jax.poles)
 from ..reference import Prefilter, char_poly
-from ._base import AbstractController
+from ..schema import Poles
+from ._base import AbstractController, AbstractControllerConfig, BuildContext
 
 # eq (39): the paper's poles, exactly as printed.
 PAPER_POLES = ((-0.7, 2.43e-7), (-0.7, -2.43e-7), (-0.75, 2.67e-7), (-0.75, -2.67e-7))
@@ -94,6 +100,7 @@ class FBL(AbstractController):
 
     def __check_init__(self):
         check_nonnegative(self, ("g_floor",))
+        check_positive(self, ("u_max",))
 
     @property
     def coeffs(self) -> Float[Array, " 4"]:
@@ -147,14 +154,45 @@ class FBL(AbstractController):
         return {"n_g_floor": state["n_floor"], "n_saturated": state["n_sat"]}
 
 
-def poles_to_arrays(poles) -> tuple[Array, Array]:
-    """`[(re, im), ...]` or `[re, ...]` (real poles) to `(poles_re, poles_im)` arrays."""
-    re, im = [], []
-    for p in poles:
-        if isinstance(p, (list, tuple)):
-            re.append(float(p[0]))
-            im.append(float(p[1]))
-        else:
-            re.append(float(p))
-            im.append(0.0)
-    return jnp.asarray(re), jnp.asarray(im)
+class AbstractFBLConfig(AbstractControllerConfig):
+    """The `[[controllers]]` keys shared by the exact FBL kinds (`fbl`, `fbl_sky`): the four
+    `poles` of eq (42) (numbers or `[re, im]` pairs), the reference `prefilter_pole` (rad/s),
+    the guards of MODEL-NOTES 5 and the road feed-forward; defaults those of `FBL`."""
+
+    # where a swept key lands in the built controller (`avss_jax.config.sweep_targets`)
+    SWEEP_PATHS: ClassVar[dict[str, str]] = {"prefilter_pole": "prefilter.pole"}
+
+    poles: Poles = PAPER_POLES
+    prefilter_pole: float = Prefilter.pole
+    g_floor: float = FBL.g_floor
+    saturate: bool = FBL.saturate
+    u_max: float | None = None
+    feedforward_w: bool = FBL.feedforward_w
+
+    def __check_init__(self):
+        _poles.check(self.poles, 4)
+        if not self.prefilter_pole > 0:
+            raise ParameterError("prefilter_pole", f"must be > 0, got {self.prefilter_pole}")
+
+    def _fields(self, ctx: BuildContext) -> dict:
+        re, im = _poles.to_arrays(self.poles)
+        return dict(
+            model=ctx.model,
+            poles_re=re,
+            poles_im=im,
+            prefilter=Prefilter(self.prefilter_pole),
+            g_floor=self.g_floor,
+            u_max=ctx.u_max if self.u_max is None else self.u_max,
+            saturate=self.saturate,
+            feedforward_w=self.feedforward_w,
+        )
+
+    @abc.abstractmethod
+    def build(self, ctx: BuildContext): ...
+
+
+class FBLConfig(AbstractFBLConfig):
+    """Config kind `fbl`: the exact FBL of the travel (eqs (38), (41))."""
+
+    def build(self, ctx: BuildContext) -> FBL:
+        return FBL(**self._fields(ctx))

@@ -22,10 +22,11 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..params import PlantParams, _f, check_nonnegative
+from ..params import PlantParams, _f, check_nonnegative, check_positive
 from ..plant import drift, input_vector, travel
 from ..reference import Prefilter, char_poly
-from ._base import AbstractController
+from ._base import AbstractController, BuildContext
+from .fbl import AbstractFBLConfig
 
 
 def sky_output(x: Float[Array, " 6"], model: PlantParams, sky) -> Float[Array, ""]:
@@ -68,6 +69,7 @@ class SkyFBL(AbstractController):
 
     def __check_init__(self):
         check_nonnegative(self, ("g_floor", "sky"))
+        check_positive(self, ("u_max",))
 
     def init(self, plant, Ts):
         A, B, Ad, Bd = self.prefilter.matrices(Ts)
@@ -101,3 +103,12 @@ class SkyFBL(AbstractController):
 
     def counters(self, state):
         return {"n_g_floor": state["n_floor"], "n_saturated": state["n_sat"]}
+
+
+class SkyFBLConfig(AbstractFBLConfig):
+    """Config kind `fbl_sky`: the keys of `fbl` plus `sky` (s)."""
+
+    sky: float = SkyFBL.sky
+
+    def build(self, ctx: BuildContext) -> SkyFBL:
+        return SkyFBL(**self._fields(ctx), sky=self.sky)

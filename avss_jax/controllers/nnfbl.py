@@ -25,29 +25,18 @@ held (zero-order hold at `T_m`).
 
 from __future__ import annotations
 
-import json
-import math
-from pathlib import Path
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .. import poles as _poles
 from ..nniol import NNIOLModel
-from ..params import _f, check_nonnegative
-from ._base import AbstractController
-
-# Key -> (type, default), the `[[controllers]]` schema of kind "nnfbl" (avss_jax.config).
-CONFIG_SCHEMA = {
-    "model_file": ("path", None),  # relative: to the config file's folder (avss_jax.cli)
-    "poles": ("poles", [-60.0, -69.0]),
-    "poles_domain": (str, "continuous"),
-    "g_floor": (float, 0.3),
-    "saturate": (bool, True),
-    "u_max": (float, None),
-}
+from ..params import ParameterError, _f, check_nonnegative, check_positive
+from ..poles import char_poly
+from ..schema import ConfigPath, Poles
+from ._base import AbstractController, AbstractControllerConfig, BuildContext
 
 
 class NNFBL(AbstractController):
@@ -72,6 +61,7 @@ class NNFBL(AbstractController):
 
     def __check_init__(self):
         check_nonnegative(self, ("g_floor",))
+        check_positive(self, ("u_max",))
         if not isinstance(self.hold, int) or self.hold < 1:
             raise ValueError(f"NNFBL.hold must be an int >= 1, got {self.hold!r}")
 
@@ -176,117 +166,71 @@ def am_coefficients(poles, domain: str, T_model: float) -> np.ndarray:
 
     **Returns:**
 
-    The real coefficients, `(n,)`.
+    The real coefficients, `(n,)` (`avss_jax.poles.char_poly` of the `z_i`).
     """
-    p = np.array([complex(*q) if isinstance(q, (list, tuple)) else complex(q) for q in poles])
+    re, im = _poles.to_arrays(poles)
+    p = np.asarray(re) + 1j * np.asarray(im)
     z = np.exp(p * T_model) if domain == "continuous" else p
-    return np.real(np.poly(z))[1:]
+    return np.asarray(char_poly(jnp.asarray(z)))
 
 
-# -- config plugin (avss_jax.config._register_plugin_controllers) --------------------------------
+def model_hold(Ts_model: float | None, Ts: float, model_file: str) -> int:
+    """The model sample time in loop samples (`Ts_model / Ts`, 1 if `None`); raises
+    `ParameterError("model_file", ...)`, naming the sidecar of `model_file`, if it is not a
+    whole number of samples."""
+    from ..model_io import model_paths
+    from ..simulate import MAX_SAMPLES
 
-_CACHE: dict = {}
-
-
-def _load(key: str, path: str):
-    """The model and its sidecar config, cached by path and modification time."""
-    from ..config import ConfigError
-    from ..model_io import ModelFileError, load_model, model_paths
-
-    eqx_path, json_path = model_paths(path)
-    try:
-        stamp = (str(Path(path).resolve()), eqx_path.stat().st_mtime_ns, json_path.stat().st_mtime_ns)
-    except OSError:
-        stamp = None
-    if stamp is not None and stamp in _CACHE:
-        return _CACHE[stamp]
-    try:
-        model = load_model(path)
-    except ModelFileError as e:
-        raise ConfigError(f"{key}: {e}") from None
-    try:
-        meta = json.loads(json_path.read_text()).get("config", {})
-    except (OSError, ValueError, AttributeError) as e:
-        raise ConfigError(f"{key}: {json_path}: cannot read the sidecar ({e})") from None
-    Ts_model = _sidecar_Ts_model(meta)
-    if isinstance(Ts_model, str):
-        raise ConfigError(f"{key}: {json_path}: {Ts_model}")
-    out = (model, Ts_model)
-    if stamp is not None:
-        _CACHE[stamp] = out
-    return out
-
-
-def _sidecar_Ts_model(meta) -> float | None | str:
-    """The sidecar's `config.Ts_model`, validated like a config key: `None` if absent (the model
-    then runs at the loop's `sim.Ts`), else a finite number > 0; an error message otherwise."""
-    if meta is None:
-        return None
-    if not isinstance(meta, dict):
-        return f"config: expected an object, got {type(meta).__name__} {meta!r}"
-    v = meta.get("Ts_model")
-    if v is None:
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-        return f"config.Ts_model: must be a finite number of seconds > 0, got {v!r}"
-    return float(v)
-
-
-def _hold(key: str, Ts_model: float | None, Ts: float, where: str = "the model") -> int:
-    from ..config import MAX_SAMPLES, ConfigError
-
+    where = model_paths(model_file)[1]
     if Ts_model is None:
         return 1
     ratio = Ts_model / Ts
     if not ratio <= MAX_SAMPLES:
-        raise ConfigError(
-            f"{key}: {where}: config.Ts_model = {Ts_model:g} s is {ratio:.3g} loop samples "
-            f"(sim.Ts = {Ts:g} s), more than the maximum {MAX_SAMPLES}"
+        raise ParameterError(
+            "model_file",
+            f"{where}: config.Ts_model = {Ts_model:g} s is {ratio:.3g} loop samples "
+            f"(sim.Ts = {Ts:g} s), more than the maximum {MAX_SAMPLES}",
         )
     hold = int(round(ratio))
     if hold < 1 or abs(hold * Ts - Ts_model) > 1e-9 * Ts_model:
-        raise ConfigError(
-            f"{key}: the model's Ts_model = {Ts_model:g} s is not a multiple of sim.Ts = {Ts:g} s"
+        raise ParameterError(
+            "model_file", f"{where}: config.Ts_model = {Ts_model:g} s is not a multiple of sim.Ts = {Ts:g} s"
         )
     return hold
 
 
-def check(key: str, c: dict) -> None:
-    """Validate an `nnfbl` controller entry (`key` is `controllers.NAME`); raises `ConfigError`."""
-    from ..config import ConfigError
+def required_file(path, what: str) -> None:
+    """Raise `ParameterError("model_file", ...)` if a controller's `model_file` is not given."""
+    if path is None:
+        raise ParameterError("model_file", f"required ({what})")
 
-    if c.get("model_file") is None:
-        raise ConfigError(f"{key}.model_file: required (a model written by `avss identify`)")
-    if c["poles_domain"] not in ("continuous", "discrete"):
-        raise ConfigError(
-            f"{key}.poles_domain: must be 'continuous' or 'discrete', got {c['poles_domain']!r}"
+
+class NNFBLConfig(AbstractControllerConfig):
+    """Config kind `nnfbl`: an `avss identify` model file, the poles of `Am` (continuous `s_i`
+    in rad/s or discrete `z_i`, `poles_domain`), and the guards; defaults those of `NNFBL`."""
+
+    model_file: ConfigPath | None = None  # relative: to the config file's folder (avss_jax.cli)
+    poles: Poles = (-60.0, -69.0)
+    poles_domain: str = "continuous"
+    g_floor: float = NNFBL.g_floor
+    saturate: bool = NNFBL.saturate
+    u_max: float | None = None
+
+    def __check_init__(self):
+        required_file(self.model_file, "a model written by `avss identify`")
+        _poles.check(self.poles, domain=self.poles_domain)
+
+    def build(self, ctx: BuildContext) -> NNFBL:
+        """The controller; the physical design model `ctx.model` is unused: NNFBL knows the
+        plant only through its identified network."""
+        nn, Ts_model = ctx.load("nniol", "model_file", self.model_file)
+        hold = model_hold(Ts_model, ctx.Ts, self.model_file)
+        am = am_coefficients(self.poles, self.poles_domain, hold * ctx.Ts)
+        return NNFBL(
+            model=nn,
+            am=jnp.asarray(am),
+            g_floor=self.g_floor,
+            u_max=ctx.u_max if self.u_max is None else self.u_max,
+            hold=hold,
+            saturate=self.saturate,
         )
-    poles = c["poles"]
-    if not poles:
-        raise ConfigError(f"{key}.poles: need at least one pole")
-    p = np.array([complex(*q) if isinstance(q, list) else complex(q) for q in poles])
-    if c["poles_domain"] == "continuous" and np.any(p.real >= 0):
-        raise ConfigError(f"{key}.poles: continuous poles must lie in the open left half plane, got {poles}")
-    if c["poles_domain"] == "discrete" and np.any(np.abs(p) >= 1):
-        raise ConfigError(f"{key}.poles: discrete poles must lie inside the unit circle, got {poles}")
-    zs = np.sort_complex(p)
-    if not np.allclose(np.sort_complex(np.conj(zs)), zs, rtol=0, atol=1e-12 * (1 + np.abs(zs).max())):
-        raise ConfigError(f"{key}.poles: complex poles must come in conjugate pairs, got {poles}")
-    if c["g_floor"] < 0:
-        raise ConfigError(f"{key}.g_floor: must be >= 0, got {c['g_floor']}")
-    _load(f"{key}.model_file", c["model_file"])
-
-
-def from_config(c: dict, model, u_max: float, Ts: float) -> NNFBL:
-    """Build the controller from a checked entry. `model` (the physical design model) is unused:
-    NNFBL knows the plant only through its identified network."""
-    del model
-    key = f"controllers.{c['name']}.model_file"
-    nn, Ts_model = _load(key, c["model_file"])
-    from ..model_io import model_paths
-
-    hold = _hold(key, Ts_model, Ts, str(model_paths(c["model_file"])[1]))
-    am = am_coefficients(c["poles"], c["poles_domain"], hold * Ts)
-    return NNFBL(
-        model=nn, am=jnp.asarray(am), g_floor=c["g_floor"], u_max=u_max, hold=hold, saturate=c["saturate"]
-    )

@@ -15,27 +15,20 @@ reference prefilter, a floor on `|G~|` at `g_floor` times `|G~(0)|` and the satu
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .. import poles as _poles
 from ..nn_lie import LieNetworks
-from ..params import PlantParams, _f, check_nonnegative
+from ..params import ParameterError, PlantParams, _f, check_nonnegative, check_positive
 from ..reference import Prefilter, char_poly
-from ._base import AbstractController
+from ..schema import ConfigPath, Poles
+from ._base import AbstractController, AbstractControllerConfig, BuildContext
 from .fbl import lie_derivatives
-
-CONFIG_SCHEMA = {
-    "model_file": ("path", None),  # Lie networks (`avss identify` with identify.kind = "lie")
-    "poles": ("poles", [-75.0, -75.0, -75.0, -75.0]),
-    "prefilter_pole": (float, 80.0),
-    "g_floor": (float, 0.3),
-    "saturate": (bool, True),
-    "u_max": (float, None),
-}
+from .nnfbl import required_file
 
 
 class NNFBLContinuous(AbstractController):
@@ -52,6 +45,7 @@ class NNFBLContinuous(AbstractController):
 
     def __check_init__(self):
         check_nonnegative(self, ("g_floor",))
+        check_positive(self, ("u_max",))
 
     def init(self, plant, Ts):
         A, B, Ad, Bd = self.prefilter.matrices(Ts)
@@ -95,68 +89,37 @@ class NNFBLContinuous(AbstractController):
         return {"n_g_floor": state["n_floor"], "n_saturated": state["n_sat"]}
 
 
-# -- config plugin (avss_jax.config._register_plugin_controllers) --------------------------------
+class NNFBLContinuousConfig(AbstractControllerConfig):
+    """Config kind `nnfbl_continuous`: Lie networks (`avss identify` with identify.kind =
+    "lie"), and the keys of the exact FBL (`fbl.AbstractFBLConfig`, without feed-forward)."""
 
-_CACHE: dict = {}
+    # where a swept key lands in the built controller (`avss_jax.config.sweep_targets`)
+    SWEEP_PATHS: ClassVar[dict[str, str]] = {"prefilter_pole": "prefilter.pole"}
 
+    model_file: ConfigPath | None = None
+    poles: Poles = (-75.0, -75.0, -75.0, -75.0)
+    prefilter_pole: float = float(NNFBLContinuous.prefilter.pole)
+    g_floor: float = NNFBLContinuous.g_floor
+    saturate: bool = NNFBLContinuous.saturate
+    u_max: float | None = None
 
-def load(key: str, path: str) -> LieNetworks:
-    """The networks at `path`, cached by path and modification times; `ConfigError` naming `key`."""
-    from ..config import ConfigError
-    from ..model_io_lie import ModelFileError, load_lie, model_paths
+    def __check_init__(self):
+        required_file(self.model_file, "Lie networks written by `avss identify`, kind = 'lie'")
+        _poles.check(self.poles, 4)
+        if not self.prefilter_pole > 0:
+            raise ParameterError("prefilter_pole", f"must be > 0, got {self.prefilter_pole}")
 
-    eqx_path, json_path = model_paths(path)
-    try:
-        stamp = (str(Path(path).resolve()), eqx_path.stat().st_mtime_ns, json_path.stat().st_mtime_ns)
-    except OSError:
-        stamp = None
-    if stamp is not None and stamp in _CACHE:
-        return _CACHE[stamp]
-    try:
-        nets = load_lie(path)
-    except ModelFileError as e:
-        raise ConfigError(f"{key}: {e}") from None
-    if stamp is not None:
-        _CACHE[stamp] = nets
-    return nets
-
-
-def check(key: str, c: dict) -> None:
-    """Validate an `nnfbl_continuous` entry (`key` is `controllers.NAME`); raises `ConfigError`."""
-    from ..config import ConfigError, _check_poles
-
-    if c.get("model_file") is None:
-        raise ConfigError(
-            f"{key}.model_file: required (Lie networks written by `avss identify`, kind = 'lie')"
+    def build(self, ctx: BuildContext) -> NNFBLContinuous:
+        """The controller; `ctx.model` (the smoothed design model) gives the measured `y^(i)`."""
+        nets, _ = ctx.load("lie", "model_file", self.model_file)
+        re, im = _poles.to_arrays(self.poles)
+        return NNFBLContinuous(
+            nets=nets,
+            model=ctx.model,
+            poles_re=re,
+            poles_im=im,
+            prefilter=Prefilter(self.prefilter_pole),
+            g_floor=self.g_floor,
+            u_max=ctx.u_max if self.u_max is None else self.u_max,
+            saturate=self.saturate,
         )
-    _check_poles(f"{key}.poles", c["poles"])
-    if c["prefilter_pole"] <= 0:
-        raise ConfigError(f"{key}.prefilter_pole: must be > 0, got {c['prefilter_pole']}")
-    if c["g_floor"] < 0:
-        raise ConfigError(f"{key}.g_floor: must be >= 0, got {c['g_floor']}")
-    load(f"{key}.model_file", c["model_file"])
-
-
-def from_config(c: dict, model, u_max: float, Ts: float) -> NNFBLContinuous:
-    """Build the controller; `model` (the smoothed design model) gives the measured `y^(i)`."""
-    from .fbl import poles_to_arrays
-
-    nets = load(f"controllers.{c['name']}.model_file", c["model_file"])
-    re, im = poles_to_arrays(c["poles"])
-    return NNFBLContinuous(
-        nets=nets,
-        model=model,
-        poles_re=re,
-        poles_im=im,
-        prefilter=Prefilter(c["prefilter_pole"]),
-        g_floor=c["g_floor"],
-        u_max=u_max,
-        saturate=c["saturate"],
-    )
-
-
-def sidecar_config(path: str) -> dict:
-    """The sidecar's `config` (training settings and fits), for reports."""
-    from ..model_io_lie import model_paths
-
-    return json.loads(model_paths(path)[1].read_text()).get("config", {})

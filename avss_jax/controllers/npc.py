@@ -41,21 +41,11 @@ from jaxtyping import Array, Float
 
 from ..lm import marq_lambda_update
 from ..nniol import NNIOLModel
-from ..params import _f, check_nonnegative
-from ._base import AbstractController
+from ..params import ParameterError, _f, check_nonnegative
+from ..schema import ConfigPath
+from ._base import AbstractController, AbstractControllerConfig, BuildContext
+from .nnfbl import model_hold, required_file
 
-# Key -> (type, default), the `[[controllers]]` schema of kind "npc" (avss_jax.config).
-CONFIG_SCHEMA = {
-    "model_file": ("path", None),  # an NNIOL model (`avss identify`), relative to the config file
-    "horizon": (int, 10),  # N, model samples
-    "rho": (float, 1e-3),  # input-move weight
-    "n_iter": (int, 5),  # LM passes per model instant
-    "lambda0": (float, 1e-2),  # initial LM damping of every instant's solve
-    "offset_correction": (bool, True),
-    "ref_pole": (float, 0.0),  # rad/s; 0: the reference held over the horizon (npccon)
-    "integral": (float, 0.0),  # 1/s; 0: no integral action (npccon)
-    "u_max": (float, None),
-}
 MAX_HORIZON = 200  # the predictions are unrolled in the trace
 MAX_ITER = 100
 
@@ -279,45 +269,45 @@ class NPC(AbstractController):
         return {"n_saturated": state["n_sat"], "n_rejected": state["n_rej"]}
 
 
-# -- config plugin (avss_jax.config._register_plugin_controllers) --------------------------------
+class NPCConfig(AbstractControllerConfig):
+    """Config kind `npc`: an NNIOL model file (`avss identify`) and the settings of `NPC`
+    (horizon `N` in model samples, input-move weight `rho`, LM passes `n_iter` per model
+    instant, ...), with `NPC`'s defaults."""
 
+    model_file: ConfigPath | None = None  # relative: to the config file's folder
+    horizon: int = NPC.horizon
+    rho: float = NPC.rho
+    n_iter: int = NPC.n_iter
+    lambda0: float = NPC.lambda0
+    offset_correction: bool = NPC.offset_correction
+    ref_pole: float = NPC.ref_pole  # rad/s; 0: the reference held over the horizon (npccon)
+    integral: float = NPC.integral  # 1/s; 0: no integral action (npccon)
+    u_max: float | None = None
 
-def check(key: str, c: dict) -> None:
-    """Validate an `npc` controller entry (`key` is `controllers.NAME`); raises `ConfigError`."""
-    from ..config import ConfigError
-    from .nnfbl import _load
+    def __check_init__(self):
+        required_file(self.model_file, "an NNIOL model written by `avss identify`")
+        if not 1 <= self.horizon <= MAX_HORIZON:
+            raise ParameterError("horizon", f"must be in 1..{MAX_HORIZON}, got {self.horizon}")
+        if not 0 <= self.n_iter <= MAX_ITER:
+            raise ParameterError("n_iter", f"must be in 0..{MAX_ITER}, got {self.n_iter}")
+        for k in ("rho", "lambda0", "ref_pole", "integral"):
+            if getattr(self, k) < 0:
+                raise ParameterError(k, f"must be >= 0, got {getattr(self, k)}")
 
-    if c.get("model_file") is None:
-        raise ConfigError(f"{key}.model_file: required (an NNIOL model written by `avss identify`)")
-    if not 1 <= c["horizon"] <= MAX_HORIZON:
-        raise ConfigError(f"{key}.horizon: must be in 1..{MAX_HORIZON}, got {c['horizon']}")
-    if not 0 <= c["n_iter"] <= MAX_ITER:
-        raise ConfigError(f"{key}.n_iter: must be in 0..{MAX_ITER}, got {c['n_iter']}")
-    for k in ("rho", "lambda0", "ref_pole", "integral"):
-        if c[k] < 0:
-            raise ConfigError(f"{key}.{k}: must be >= 0, got {c[k]}")
-    _load(f"{key}.model_file", c["model_file"])
-
-
-def from_config(c: dict, model, u_max: float, Ts: float) -> NPC:
-    """Build the controller from a checked entry (`model`, the physical design model, is unused)."""
-    del model
-    from ..model_io import model_paths
-    from .nnfbl import _hold, _load
-
-    key = f"controllers.{c['name']}.model_file"
-    nn, Ts_model = _load(key, c["model_file"])
-    hold = _hold(key, Ts_model, Ts, str(model_paths(c["model_file"])[1]))
-    return NPC(
-        model=nn,
-        rho=c["rho"],
-        ref_pole=c["ref_pole"],
-        integral=c["integral"],
-        T_model=hold * Ts,
-        lambda0=c["lambda0"],
-        u_max=u_max,
-        horizon=c["horizon"],
-        n_iter=c["n_iter"],
-        hold=hold,
-        offset_correction=c["offset_correction"],
-    )
+    def build(self, ctx: BuildContext) -> NPC:
+        """The controller (`ctx.model`, the physical design model, is unused)."""
+        nn, Ts_model = ctx.load("nniol", "model_file", self.model_file)
+        hold = model_hold(Ts_model, ctx.Ts, self.model_file)
+        return NPC(
+            model=nn,
+            rho=self.rho,
+            ref_pole=self.ref_pole,
+            integral=self.integral,
+            T_model=hold * ctx.Ts,
+            lambda0=self.lambda0,
+            u_max=ctx.u_max if self.u_max is None else self.u_max,
+            horizon=self.horizon,
+            n_iter=self.n_iter,
+            hold=hold,
+            offset_correction=self.offset_correction,
+        )

@@ -28,3 +28,6 @@ class Passive(AbstractController):
 
     def acting_on(self, plant: PlantParams) -> PlantParams:
         return dataclasses.replace(plant, bypass=jnp.ones_like(plant.bypass))
+
+    def counters(self, state):
+        return {}

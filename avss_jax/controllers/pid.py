@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..params import _f, check_nonnegative, check_positive
+from ..params import _check, _f, check_nonnegative, check_positive
 from ._base import AbstractController
 
 
@@ -34,9 +36,13 @@ class PID(AbstractController):
     direction: Float[Array, ""] = eqx.field(converter=_f, default=-1.0)
     saturate: bool = eqx.field(static=True, default=True)
 
+    # `u_max` defaults to `plant.u_max` in a config (`avss_jax.config`)
+    CONTEXT_KEYS: ClassVar[tuple[str, ...]] = ("u_max",)
+
     def __check_init__(self):
         check_positive(self, ("Ti", "alpha", "u_max"))
         check_nonnegative(self, ("Kp", "Td"))
+        _check(self, ("direction",), lambda v: (v == 1) | (v == -1), "must be -1 or 1")
 
     def init(self, plant, Ts):
         z = jnp.zeros(())

@@ -23,3 +23,6 @@ class Relay(AbstractController):
     def step(self, state, t, measurement, reference):
         e = reference - measurement.y
         return self.direction * self.d * jnp.where(e >= 0, 1.0, -1.0), state
+
+    def counters(self, state):
+        return {}

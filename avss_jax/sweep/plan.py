@@ -1,16 +1,16 @@
 """The sweep plan: which leaves of the `evaluate` arguments each swept key sets.
 
 **Exactness.** A sweep row is the same computation as `avss run CONFIG --set k=v ...` of that
-scenario. `plan_sweep` builds the base scenario with `config.build` (at the first scenario's
-values) and then *discovers* (`_discover_slots`), by building the scenario again at other values
-of each swept key, which leaves of the `evaluate` arguments that key sets: `plant.ms` sets
-`plant.ms` and also the design model's `ms` (in `Scenario.model` and inside an FBL controller)
-unless `[model]` pins it; `plant.u_max` also sets `metrics.u_max` and the controllers' `u_max`
-unless those are given. A key is accepted only if each leaf it sets equals the swept value
-(checked at three values) and nothing static changes; inside the vmapped function those leaves
-are replaced by the scenario's value. Swept ranges are validated before any work starts by
-resolving the config at each grid value or at both ends of each range, so a non-physical value
-fails with one line naming the key.
+scenario. `plan_sweep` builds the base scenario once with `config.build` (at the first
+scenario's values) and maps each swept key to the leaves of the `evaluate` arguments it sets
+through the explicit paths of `config.sweep_targets` (`build` read backwards: `plant.ms` sets
+`plant.ms` and also the design model's `ms` inside an FBL controller unless `[model]` pins it;
+`plant.u_max` also sets `metrics.u_max` and the controllers' `u_max` unless those are given;
+`controllers.NAME.prefilter_pole` sets that controller's `prefilter.pole`). Each target must be
+a float scalar leaf holding the swept value in the base scenario; inside the vmapped function
+those leaves are replaced by the scenario's value. Swept ranges are validated before any work
+starts by resolving the config at each grid value or at both ends of each range, so a
+non-physical value fails with one line naming the key.
 
 The arguments are split with `eqx.partition(args, eqx.is_array)`: the arrays are the leaves
 above, everything else (an MLP's activation function) is the static part of the compiled
@@ -26,7 +26,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from ..config import ConfigError, build
+from ..config import EVAL_ARGS, ConfigError, build, sweep_targets
 from .spec import SweepSpec, parse_spec, scenario_config, spec_hash
 
 
@@ -85,56 +85,35 @@ class SweepPlan:
         return self.spec.values[i * self.chunk_size : (i + 1) * self.chunk_size]
 
 
-def _resolve_at(cfg, spec, base_row, j, v):
-    row = list(base_row)
-    row[j] = v
-    try:
-        return scenario_config(cfg, spec.keys, row)
-    except ConfigError as e:
-        raise ConfigError(f"{spec.prefix(spec.keys[j])}: value {v!r} is invalid: {e}") from None
-
-
-def _discover_slots(cfg, spec, base_row, names, leaves, treedefs, statics) -> dict[str, list]:
-    """Per controller, per swept key, the indices of the base leaves that key sets, found by
-    building the scenario at two other values of the key (the farthest from the base value and
-    a middle one) and comparing leaves. Raises `ConfigError` for a key that changes a static
-    setting, sets a leaf to a derived value, or has no effect."""
+def _explicit_slots(cfg, spec, base, base_row, names, flat) -> dict[str, list]:
+    """Per controller, per swept key, the indices of the base leaves that key sets: the explicit
+    paths of `config.sweep_targets`, each checked to exist as a float scalar leaf that holds the
+    swept value in the base scenario. Raises `ConfigError` for a target that does not (a derived
+    value) or a key that sets nothing."""
+    index = {n: {jax.tree_util.keystr(path): i for i, (path, _) in enumerate(flat[n])} for n in names}
     slots = {n: [] for n in names}
     for j, key in enumerate(spec.keys):
         where = spec.prefix(key)
-        col = spec.values[:, j]
-        others = np.unique(col[col != base_row[j]])
-        if others.size == 0:  # a one-value axis: the base scenario already has it
-            for n in names:
-                slots[n].append(())
-            continue
-        probes = [others[np.argmax(np.abs(others - base_row[j]))], others[others.size // 2]]
-        found = {n: None for n in names}
-        for v in probes:
-            scen = build(_resolve_at(cfg, spec, base_row, j, float(v)))
-            for n in names:
-                dynamic, static = _partition(scen, n)
-                fl, td = jax.tree_util.tree_flatten_with_path(dynamic)
-                if td != treedefs[n] or eqx.tree_equal(static, statics[n]) is not True:
-                    raise ConfigError(f"{where}: not sweepable: it changes a static setting of {n}")
-                changed = []
-                for i, ((path, new), old) in enumerate(zip(fl, leaves[n])):
-                    a, b = np.asarray(new), np.asarray(old)
-                    if a.shape == b.shape and np.array_equal(a, b, equal_nan=True):
-                        continue
-                    if a.shape != () or float(a) != float(v) or float(b) != float(base_row[j]):
-                        raise ConfigError(
-                            f"{where}: not sweepable: it sets {n}{jax.tree_util.keystr(path)} "
-                            "to a derived value, not to the swept value"
-                        )
-                    changed.append(i)
-                if found[n] is not None and found[n] != changed:
-                    raise ConfigError(f"{where}: not sweepable: its effect on {n} is not uniform")
-                found[n] = changed
-        if not any(found.values()):
-            raise ConfigError(f"{where}: has no effect on any controller's scenario")
+        any_target = False
         for n in names:
-            slots[n].append(tuple(found[n]))
+            found = []
+            for target in sweep_targets(cfg, key, n, base.controllers[n]):
+                head, *rest = target.split(".")
+                ks = f"[{EVAL_ARGS.index(head)}]" + "".join(f".{a}" for a in rest)
+                i = index[n].get(ks)
+                leaf = None if i is None else np.asarray(flat[n][i][1])
+                if leaf is None or leaf.shape != () or leaf.dtype != np.float64:
+                    raise ConfigError(f"{where}: not sweepable: {n} has no traced scalar at {target}")
+                if float(leaf) != float(base_row[j]):
+                    raise ConfigError(
+                        f"{where}: not sweepable: it sets {n}.{target} to a derived value, not to "
+                        "the swept value"
+                    )
+                found.append(i)
+            any_target |= bool(found)
+            slots[n].append(tuple(found))
+        if not any_target:
+            raise ConfigError(f"{where}: has no effect on any controller's scenario")
     return slots
 
 
@@ -163,7 +142,7 @@ def plan_sweep(cfg: dict, chunk_size: int | None = None) -> SweepPlan:
     leaves = {n: [leaf for _, leaf in flat[n][0]] for n in names}
     treedefs = {n: flat[n][1] for n in names}
     statics = {n: parts[n][1] for n in names}
-    slots = _discover_slots(cfg, spec, base_row, names, leaves, treedefs, statics)
+    slots = _explicit_slots(base_cfg, spec, base, base_row, names, {n: flat[n][0] for n in names})
     for n in names:
         seen = {}
         for key, idx in zip(spec.keys, slots[n]):

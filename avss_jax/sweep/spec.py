@@ -2,8 +2,8 @@
 parsed and checked into a `SweepSpec`, the scenario table it describes (grid axes or random
 samples), the resolved config of one scenario, and the hash that names a sweep's results.
 
-The only module of the package that reads config schemas: `_check_key` decides from them which
-keys may be swept (numeric, traced), before any scenario is built.
+The only module of the package that reads config schemas: `_check_key` decides from the config
+classes which keys may be swept (float fields that are not static), before any scenario is built.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from ..config import CONTROLLER_SCHEMAS, ROAD_SCHEMAS, SCHEMA, ConfigError, apply_set, resolve
+from ..config import ConfigError, apply_set, key_class, resolve
+from ..schema import keys_of
 
 FORMAT_VERSION = 1  # of the stored chunks; part of `spec_hash`
 DEFAULT_CHUNK_SIZE = 256
@@ -27,6 +28,7 @@ MODES = ("grid", "random")
 METHODS = ("uniform", "lhs")
 _SPEC_KEYS = ("mode", "grid", "ranges", "method", "n", "seed", "chunk_size", "plot")
 _NOT_SWEEPABLE = {"controllers.pid.direction": "it is the loop's sign, -1 or 1"}
+SWEEPABLE_SECTIONS = ("plant", "model", "road", "sim", "metrics", "controllers")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,50 +88,29 @@ def _grid_axis(key, v) -> list[float]:
 
 
 def _check_key(cfg: dict, prefix: str, key: str) -> None:
-    """Reject keys that are unknown, non-numeric or static, with a one-line message."""
+    """Reject keys that are unknown, non-numeric or static, with a one-line message. What a key
+    is comes from its config class (`avss_jax.config.key_class`): a float field, not static."""
     parts = key.split(".")
     where = f"{prefix}.{key}" if prefix else key
-    generic = f"controllers.{_kind_of(cfg, parts[1])}.{parts[-1]}" if len(parts) == 3 else key
+    if parts[0] not in SWEEPABLE_SECTIONS:
+        raise ConfigError(
+            f"{where}: cannot sweep section {parts[0]!r} (sweepable: {', '.join(SWEEPABLE_SECTIONS)})"
+        )
+    try:
+        cls, name = key_class(cfg, key)
+    except ConfigError as e:
+        raise ConfigError(f"{prefix + '.' if prefix else ''}{e}") from None
+    kind = {c["name"]: c["kind"] for c in cfg["controllers"]}.get(parts[1]) if len(parts) == 3 else None
+    generic = f"controllers.{kind}.{name}" if kind else key
     if generic in _NOT_SWEEPABLE:
         raise ConfigError(f"{where}: not sweepable: {_NOT_SWEEPABLE[generic]}")
-    if parts[0] == "controllers":
-        if len(parts) != 3:
-            raise ConfigError(f"{where}: expected controllers.NAME.key")
-        kind = _kind_of(cfg, parts[1])
-        if kind is None:
-            names = ", ".join(c["name"] for c in cfg["controllers"])
-            raise ConfigError(f"{where}: no controller named {parts[1]!r} (have: {names})")
-        schema = CONTROLLER_SCHEMAS[kind]
-    elif len(parts) != 2:
-        raise ConfigError(f"{where}: expected section.key (or controllers.NAME.key)")
-    elif parts[0] in ("plant", "model", "metrics"):
-        schema = SCHEMA[parts[0]]
-    elif parts[0] == "road":
-        schema = ROAD_SCHEMAS[cfg["road"]["kind"]]
-    elif parts[0] == "sim":
-        if parts[1] in SCHEMA["sim"] and parts[1] != "travel_limit":
-            raise ConfigError(
-                f"{where}: not sweepable: static (it sets the compiled program); "
-                "only sim.travel_limit is traced"
-            )
-        schema = SCHEMA["sim"]
-    else:
-        raise ConfigError(
-            f"{where}: cannot sweep section {parts[0]!r} "
-            "(sweepable: plant, model, road, sim, metrics, controllers)"
-        )
-    name = parts[-1]
-    if name not in schema:
-        raise ConfigError(f"{where}: unknown key (known: {', '.join(sorted(schema))})")
-    if schema[name][0] is not float:
+    keys = keys_of(cls)
+    if name not in keys:
+        raise ConfigError(f"{where}: unknown key (known: {', '.join(sorted(keys))})")
+    if next(f for f in dataclasses.fields(cls) if f.name == name).metadata.get("static", False):
+        raise ConfigError(f"{where}: not sweepable: static (it sets the compiled program)")
+    if keys[name].kind is not float:
         raise ConfigError(f"{where}: not sweepable: only numeric (float) keys can be swept")
-
-
-def _kind_of(cfg, name):
-    for c in cfg["controllers"]:
-        if c["name"] == name:
-            return c["kind"]
-    return None
 
 
 def parse_spec(cfg: dict[str, Any], chunk_size: int | None = None) -> SweepSpec:

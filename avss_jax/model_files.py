@@ -1,0 +1,71 @@
+"""Model files of the NN controllers, read for a config (the edge's only file I/O for
+controllers; `avss_jax.controllers` never opens a file).
+
+`load(kind, key, path)` is the `BuildContext.load` that `avss_jax.config.build` passes to the
+controller configs: `kind` "nniol" (an `avss identify` NNIOL model, `avss_jax.model_io`) or
+"lie" (Lie networks, `avss_jax.model_io_lie`); it returns `(model, Ts_model)` (`Ts_model`: the
+sidecar's `config.Ts_model` in s, `None` if absent) and raises `ConfigError` naming `key`.
+Results are cached per path and modification times, so a sweep or an ensemble that builds the
+scenario again reads each file once.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from .schema import ConfigError
+
+_CACHE: dict = {}
+
+
+def load(kind: str, key: str, path: str):
+    """`(model, Ts_model)` of the model file at `path` (module docstring)."""
+    if kind == "lie":
+        from .model_io_lie import ModelFileError, model_paths
+        from .model_io_lie import load_lie as read
+    else:
+        from .model_io import ModelFileError, model_paths
+        from .model_io import load_model as read
+
+    eqx_path, json_path = model_paths(path)
+    try:
+        stamp = (kind, str(Path(path).resolve()), eqx_path.stat().st_mtime_ns, json_path.stat().st_mtime_ns)
+    except OSError:
+        stamp = None
+    if stamp is not None and stamp in _CACHE:
+        return _CACHE[stamp]
+    try:
+        model = read(path)
+    except ModelFileError as e:
+        raise ConfigError(f"{key}: {e}") from None
+    if kind == "lie":
+        out = (model, None)
+    else:
+        try:
+            meta = json.loads(json_path.read_text()).get("config", {})
+        except (OSError, ValueError, AttributeError) as e:
+            raise ConfigError(f"{key}: {json_path}: cannot read the sidecar ({e})") from None
+        Ts_model = sidecar_Ts_model(meta)
+        if isinstance(Ts_model, str):
+            raise ConfigError(f"{key}: {json_path}: {Ts_model}")
+        out = (model, Ts_model)
+    if stamp is not None:
+        _CACHE[stamp] = out
+    return out
+
+
+def sidecar_Ts_model(meta) -> float | None | str:
+    """The sidecar's `config.Ts_model`, validated like a config key: `None` if absent (the model
+    then runs at the loop's `sim.Ts`), else a finite number > 0; an error message otherwise."""
+    if meta is None:
+        return None
+    if not isinstance(meta, dict):
+        return f"config: expected an object, got {type(meta).__name__} {meta!r}"
+    v = meta.get("Ts_model")
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        return f"config.Ts_model: must be a finite number of seconds > 0, got {v!r}"
+    return float(v)
