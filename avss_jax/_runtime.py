@@ -1,6 +1,20 @@
-"""Process set-up of the `avss` command (issue 15): every core as a host device, and JAX's
-persistent compilation cache. Edge code; the library itself changes nothing in a process that
-merely imports it.
+"""Process set-up (issues 11, 15): XLA's CPU instruction set, every core as a host device, and
+JAX's persistent compilation cache. Edge code, called by `avss_jax/__init__.py` and `cli.main`.
+
+- **Instruction set (every process that imports avss_jax).** The closed loops through the
+  eq (5) bump are chaotic (README, "Chaos"): a last-bit difference in the compiled arithmetic
+  moves a nominal metric by up to its ensemble spread. XLA compiles for the host's instruction
+  set, so AVX2+FMA and AVX-512 machines round differently, and a number measured on one machine
+  was another draw on the next (measured: `fbl_fast` overshoot 3.32 % on the machine that wrote
+  the README of session 3, 8.03 % on an AVX2 machine, 3.47 % capped at AVX and 2.79 % at SSE4.2,
+  same code). `configure_isa` therefore caps XLA's CPU code generation at SSE4.2
+  (`--xla_cpu_max_isa=SSE4_2`), which every x86-64 CPU of the last 15 years has, and which has
+  no fused multiply-add, so that the same code gives the same bits on any of them: the README's
+  numbers are then those of any x86-64 machine. It must act before the JAX backend starts, so
+  import avss_jax before running any JAX computation. `AVSS_XLA_ISA=native` (or `AVX2`,
+  `AVX512`, ...) lifts the cap, for speed (measured: `avss sweep configs/sweep_mass.toml` took
+  19.7 s native and 20.5 s capped, compile included); an `--xla_cpu_max_isa` already in
+  `XLA_FLAGS` wins. Not applied on other architectures (ARM results are their own).
 
 - **Host devices.** The XLA CPU backend is one device unless
   `--xla_force_host_platform_device_count` says otherwise, and the flag is read once, when the
@@ -24,6 +38,10 @@ from __future__ import annotations
 import os
 import sys
 
+ISA_ENV = "AVSS_XLA_ISA"
+ISA_FLAG = "--xla_cpu_max_isa"
+DEFAULT_ISA = "SSE4_2"
+ISAS = ("SSE4_2", "AVX", "AVX2", "AVX512", "AVX512_VNNI", "AVX512_BF16", "AMX", "AMX_FP16")
 DEVICES_ENV = "AVSS_HOST_DEVICES"
 CACHE_ENV = "AVSS_JAX_CACHE"
 FLAG = "--xla_force_host_platform_device_count"
@@ -49,6 +67,33 @@ def is_cli() -> bool:
         return True
     argv = list(getattr(sys, "orig_argv", []))
     return any(argv[i : i + 2] == ["-m", "avss_jax.cli"] for i in range(len(argv)))
+
+
+def configure_isa() -> None:
+    """Cap XLA's CPU instruction set (module docstring). Records what it did in `STATE["isa"]`;
+    a bad `AVSS_XLA_ISA` is recorded and reported by `cli.main` as a user error."""
+    import platform
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if ISA_FLAG in flags:
+        STATE["isa"] = flags.split(ISA_FLAG + "=", 1)[-1].split()[0] + " (from XLA_FLAGS)"
+        return
+    want = os.environ.get(ISA_ENV, "").strip() or DEFAULT_ISA
+    if want.lower() == "native":
+        STATE["isa"] = f"native ({ISA_ENV})"
+        return
+    if want.upper() not in ISAS:
+        STATE["error"] = f"{ISA_ENV}: expected native or one of {', '.join(ISAS)}, got {want!r}"
+        return
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        STATE["isa"] = f"native ({platform.machine()})"
+        return
+    xb = sys.modules.get("jax._src.xla_bridge")
+    if xb is not None and xb.backends_are_initialized():
+        STATE["isa"] = "native (JAX was already running: import avss_jax first)"
+        return
+    os.environ["XLA_FLAGS"] = f"{flags} {ISA_FLAG}={want.upper()}".strip()
+    STATE["isa"] = want.upper()
 
 
 def configure_devices() -> None:
@@ -131,4 +176,5 @@ def describe() -> str:
     c = f"compilation cache {cache} ({CACHE_ENV}=0 to switch off)" if cache else "compilation cache off"
     if STATE.get("cache_error"):
         c += f" ({STATE['cache_error']})"
-    return f"jax {jax.__version__} on {n} {kind} device(s){how}; {c}"
+    isa = f", instruction set {STATE['isa']}" if kind == "cpu" and STATE.get("isa") else ""
+    return f"jax {jax.__version__} on {n} {kind} device(s){how}{isa}; {c}"
