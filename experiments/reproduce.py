@@ -960,11 +960,18 @@ def section_sweepbench(out: str, results: dict, path: str = BENCH_SWEEP) -> str:
     mem = raw.get("memory_100k")
     row = next((row for row in r.get("rows", []) if row[1].startswith("100k")), None)
     if mem:
-        t = re.search(r"([0-9.]+) s horizon", row[1]).group(1) if row else "?"
+
+        def find(pat, text, default="?"):
+            hit = re.search(pat, text or "")
+            return hit.group(1) if hit else default
+
+        t = find(r"([0-9.]+) s horizon", row and row[1])
+        nc = find(r"x (\d+) controllers", row and row[1])
+        chunk = find(r"chunk (\d+)", row and row[3])
         ok = "finished" if mem["rc"] == 0 else f"exited {mem['rc']}"
         lines.append(
-            f"100k scenarios (`avss sweep configs/sweep_random.toml --set sweep.n=100000`, 2 controllers, "
-            f"{t} s horizon, chunks of 256, in a fresh process) {ok} in {int(mem['wall_s'] // 60)} min "
+            f"100k scenarios (`avss sweep configs/sweep_random.toml --set sweep.n=100000`, {nc} controllers, "
+            f"{t} s horizon, chunks of {chunk}, in a fresh process) {ok} in {int(mem['wall_s'] // 60)} min "
             f"{mem['wall_s'] % 60:.0f} s with a peak resident memory of {mem['peak_rss_mib']:.0f} MiB."
         )
     results["sweepbench"] = {"sizes": sizes, "devices": devs}
