@@ -1,6 +1,6 @@
 """Experiment configs: a plain dict (parsed from TOML at the CLI edge) is validated strictly and
 turned into the PyTrees that the simulator runs. No file I/O here (model files are read through
-the `load` function the caller passes, `avss_jax.model_files.load` by default).
+the `load` function the caller passes, `avss_jax.cli.model_files.load` by default).
 
 The schema is the Modules' own (`avss_jax.schema`): each section or kind below names the class
 whose fields are its keys, and `resolve` builds those classes, so their `__check_init__` is the
@@ -19,7 +19,7 @@ concerns (`plant.ms: must be finite and > 0, got -1.0`), raised before any work 
 | `[[controllers]]` | `CONTROLLERS[kind]` | `name`, `kind`, then the class's keys |
 
 `[sweep]`, `[tune]` and `[identify]` belong to the commands of those names (`avss_jax.sweep`,
-`avss_jax.tune`, `avss_jax._cli_identify`); `resolve` checks only that they are tables.
+`avss_jax.tune`, `avss_jax.cli.identify`); `resolve` checks only that they are tables.
 """
 
 from __future__ import annotations
@@ -301,10 +301,10 @@ def build(cfg: dict, load=None) -> Scenario:
     The controllers' design model is `[plant]` with the smoothing of `PlantParams.smoothed()`,
     overridden key by key by `[model]` (so a sweep or `--set` of `plant.ms` moves the model too,
     unless `[model]` pins it: set `model.ms` to study a mismatched model). `load` reads the NN
-    controllers' model files (`BuildContext.load`; default `avss_jax.model_files.load`).
+    controllers' model files (`BuildContext.load`; default `avss_jax.cli.model_files.load`).
     """
     if load is None:
-        from .model_files import load
+        from .cli.model_files import load
     plant = construct(SECTIONS["plant"], "plant", **cfg["plant"])
     base = plant.smoothed()
     model_vals = {f: getattr(base, f) for f in keys_of(SECTIONS["model"])}

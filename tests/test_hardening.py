@@ -136,7 +136,7 @@ def test_avss_folder_is_replaced_as_a_whole(capsys, tmp_path, monkeypatch):
     assert {"travel_pid.png", "travel_fbl.png"} <= set(os.listdir(out / "figures"))
     (out / "extra.txt").write_text("stale")
     # a failure while writing the new folder leaves the old one exactly as it was
-    import avss_jax.plotting as P
+    import avss_jax.cli.plotting as P
 
     def boom(*a, **k):
         raise RuntimeError("disk on fire")
@@ -166,7 +166,7 @@ def test_avss_folder_is_replaced_as_a_whole(capsys, tmp_path, monkeypatch):
 
 
 def test_out_with_missing_parents_is_created_and_removed_on_failure(capsys, tmp_path, monkeypatch):
-    import avss_jax.plotting as P
+    import avss_jax.cli.plotting as P
 
     monkeypatch.setattr(P, "write_run_figures", lambda *a, **k: 1 / 0)
     with pytest.raises(ZeroDivisionError):
@@ -178,7 +178,7 @@ def test_out_with_missing_parents_is_created_and_removed_on_failure(capsys, tmp_
 
 
 def test_sigterm_in_process_is_like_sigint(capsys, tmp_path, monkeypatch):
-    import avss_jax.plotting as P
+    import avss_jax.cli.plotting as P
 
     def term(*a, **k):
         os.kill(os.getpid(), signal.SIGTERM)
@@ -198,7 +198,7 @@ def test_sigterm_in_process_is_like_sigint(capsys, tmp_path, monkeypatch):
 def _start_stuck_run(out):
     """A real `avss run` that hangs in the write phase (figures), after its files are written."""
     code = (
-        "import sys, time; import avss_jax.plotting as P; "
+        "import sys, time; import avss_jax.cli.plotting as P; "
         "P.write_run_figures = lambda *a, **k: time.sleep(600); "
         "from avss_jax.cli import main; "
         f"sys.exit(main(['run', {OPEN!r}, '--out', {str(out)!r}, '--set', 'sim.t_final=0.05']))"

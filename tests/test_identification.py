@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from avss_jax import identification as idf
-from avss_jax._cli_identify import resolve_identify
 from avss_jax.cli import main
+from avss_jax.cli.identify import resolve_identify
 from avss_jax.identification import IdentifySettings
 from avss_jax.params import PlantParams
 from avss_jax.schema import keys_of

@@ -26,7 +26,7 @@ import pytest
 import tomli_w
 
 from avss_jax import cli
-from avss_jax._cli_sweep import HEARTBEAT_TIMEOUT_S
+from avss_jax.cli.sweep import HEARTBEAT_TIMEOUT_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROW_RTOL = 1e-9  # the bound for J (and every other float column) across process counts

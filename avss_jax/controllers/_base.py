@@ -84,7 +84,7 @@ class BuildContext:
     - `Ts`: the loop's sample time `sim.Ts` (s);
     - `load(kind, key, path)`: reads a model file (`kind` "nniol" or "lie") and returns
       `(model, Ts_model)`, raising `ConfigError` naming `key`. The CLI edge supplies it
-      (`avss_jax.model_files.load`); the core does no file I/O.
+      (`avss_jax.cli.model_files.load`); the core does no file I/O.
     """
 
     model: PlantParams

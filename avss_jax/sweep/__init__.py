@@ -1,8 +1,8 @@
 """Batched robustness sweeps: every controller of a config on thousands of scenarios, in one
 vmapped, jit-compiled computation per chunk, sharded over every device JAX sees.
 
-No file I/O here: `avss_jax._cli_sweep` reads the config, stores chunks and writes the results;
-`avss_jax.plotting_sweep` draws them. One concept per module:
+No file I/O here: `avss_jax.cli.sweep` reads the config, stores chunks and writes the results;
+`avss_jax.cli.plotting_sweep` draws them. One concept per module:
 
 - `spec`: the `[sweep]` section below, parsed into a `SweepSpec` and its scenario table;
 - `plan`: `plan_sweep`, which leaves of the `evaluate` arguments each swept key sets (and why

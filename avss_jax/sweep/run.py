@@ -9,7 +9,7 @@ status value in its row (`avss_jax.simulate.Status`); it never aborts the chunk.
 
 **Several processes / hosts.** `avss sweep --coordinator HOST:PORT --num-processes N
 --process-id I` (or no flags under SLURM's `srun` / Open MPI's `mpirun`) runs this same code in
-N processes joined by `jax.distributed` (see `avss_jax._cli_sweep`): `jax.devices()` is then the
+N processes joined by `jax.distributed` (see `avss_jax.cli.sweep`): `jax.devices()` is then the
 global device list, the mesh spans every process, inputs are built with
 `jax.make_array_from_callback` (each process supplies its own shards of the same deterministic
 scenario table) and results are gathered with `multihost_utils.process_allgather` (gloo on CPU).

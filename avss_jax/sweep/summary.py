@@ -1,7 +1,7 @@
 """The summary of a sweep table (`run.assemble`): per controller, failure and requirement
 counts, the worst case, mean and percentiles of each metric, and with a passive controller in
 the sweep, every controller's ratios to it scenario by scenario (issue 17). Written to
-`summary.json` by `avss_jax._cli_sweep`.
+`summary.json` by `avss_jax.cli.sweep`.
 """
 
 from __future__ import annotations

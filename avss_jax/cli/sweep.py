@@ -71,7 +71,7 @@ import traceback
 
 import numpy as np
 
-from .cli import UserError, add_config_args, read_config, write_toml
+from .common import UserError, add_config_args, read_config, write_toml
 
 # Passed to `jax.distributed.initialize` (its defaults in jax 0.10.2: 300, 100, 300 s).
 INIT_TIMEOUT_S = 300  # every process must have connected by then (staggered job starts)
@@ -456,7 +456,7 @@ def restart_distributed(args, kw: dict) -> None:
     `jax.distributed.initialize(**kw)` with the stated timeouts (and gloo for CPU gathers),
     then runs the same command line. Only when this process was started with that command line:
     a caller of `cli.main([...])` in Python gets a `UserError` instead."""
-    from .cli import make_parser
+    from . import make_parser
 
     try:  # argparse reports a mismatch on stderr: not this command's message
         with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
@@ -528,7 +528,7 @@ def run(args) -> int:
     if dist is not None and not jax.distributed.is_initialized():
         restart_distributed(args, dist)
 
-    from .config import ConfigError
+    from ..config import ConfigError
 
     n_proc, me = jax.process_count(), jax.process_index()
     if n_proc == 1:
@@ -553,10 +553,9 @@ def run(args) -> int:
                 f"({_first_line(e)}); the chunks done so far are stored: run the same command "
                 "again to resume",
             )
-        from . import cli
+        from .common import Terminated
 
-        terminated = getattr(cli, "Terminated", None)  # SIGTERM/SIGHUP, where cli.main has it
-        if terminated is not None and isinstance(e, terminated) and e.args:
+        if isinstance(e, Terminated) and e.args:  # SIGTERM/SIGHUP, raised by cli.main's handler
             _abort(128 + int(e.args[0]), f"avss: terminated (signal {e.args[0]})")
         if isinstance(e, OSError):  # e.g. a full disk while writing: one line, as `cli.main`
             _abort(1, f"avss: error: process {me}/{n_proc}: {e}")
@@ -567,7 +566,7 @@ def run(args) -> int:
 def _sweep(args, cfg) -> int:
     import jax
 
-    from . import sweep as S
+    from .. import sweep as S
 
     n_proc, me = jax.process_count(), jax.process_index()
     writer = me == 0
@@ -616,13 +615,13 @@ def _sweep(args, cfg) -> int:
 def _chunks(args, cfg, plan, store, stored, done, out, n_proc, me) -> int:
     import jax
 
-    from . import sweep as S
+    from .. import sweep as S
 
     writer = me == 0
     runner = S.ChunkRunner(plan)
     nc = len(plan.controllers)
     devs = runner.devices
-    from . import _runtime
+    from .. import _runtime
 
     _log(_runtime.describe())
     _log(

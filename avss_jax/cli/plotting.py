@@ -99,3 +99,22 @@ def write_run_figures(out_dir, t, w, y_ref, ys, us, u_max):
             os.path.join(fig_dir, f"travel_{name}.png"),
             title=f"Suspension travel: {name}",
         )
+
+
+def loss_figure(history, path, selected=None):
+    """`avss tune`'s history: the objective, J on the smooth plant and the validation mean J on
+    the exact plant per iteration, the selected iterate marked."""
+    it = [r["iteration"] for r in history]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.semilogy(it, [r["loss"] for r in history], label="objective")
+    ax.semilogy(it, [r["J"] for r in history], label="J (smooth plant)")
+    if "val_J_mean" in history[0]:
+        ax.semilogy(it, [r["val_J_mean"] for r in history], label="J (exact plant, validation mean)")
+    if selected is not None:
+        ax.axvline(selected, color="k", ls=":", lw=1, label=f"selected (iteration {selected})")
+    ax.set(xlabel="iteration", ylabel="loss", title="Tuning history")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -30,14 +30,14 @@ import time
 
 import numpy as np
 
-from .cli import AtomicDir, UserError
+from .common import AtomicDir, UserError
 
 
 def resolve_lie(section: dict) -> dict:
     """Validate `[identify]` with `kind = "lie"` strictly (the fields of
     `nn_lie.LieIdentifySettings`); `UserError` naming `identify.<key>`."""
-    from .nn_lie import LieIdentifySettings
-    from .schema import ConfigError, construct, read
+    from ..nn_lie import LieIdentifySettings
+    from ..schema import ConfigError, construct, read
 
     try:
         out = read(LieIdentifySettings, section, "identify")
@@ -50,10 +50,10 @@ def resolve_lie(section: dict) -> dict:
 def run_lie(args, cfg: dict) -> int:
     import jax.random as jr
 
-    from .config import build
-    from .lm import Marq
-    from .model_io_lie import save_lie
-    from .nn_lie import LieStructure, closed_loop_states, fit_lie_networks, fit_report, lie_targets
+    from ..config import build
+    from ..lm import Marq
+    from ..model_io_lie import save_lie
+    from ..nn_lie import LieStructure, closed_loop_states, fit_lie_networks, fit_report, lie_targets
 
     idc = resolve_lie(cfg["identify"])
     scen = build(cfg)

@@ -15,7 +15,7 @@ import json
 import math
 from pathlib import Path
 
-from .schema import ConfigError
+from ..schema import ConfigError
 
 _CACHE: dict = {}
 
@@ -23,11 +23,11 @@ _CACHE: dict = {}
 def load(kind: str, key: str, path: str):
     """`(model, Ts_model)` of the model file at `path` (module docstring)."""
     if kind == "lie":
-        from .model_io_lie import ModelFileError, model_paths
-        from .model_io_lie import load_lie as read
+        from ..model_io_lie import ModelFileError, model_paths
+        from ..model_io_lie import load_lie as read
     else:
-        from .model_io import ModelFileError, model_paths
-        from .model_io import load_model as read
+        from ..model_io import ModelFileError, model_paths
+        from ..model_io import load_model as read
 
     eqx_path, json_path = model_paths(path)
     try:

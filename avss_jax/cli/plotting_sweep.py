@@ -30,7 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap, LogNorm  # noqa: E402
 
-from .roads import iso8608_class_of  # noqa: E402
+from ..roads import iso8608_class_of  # noqa: E402
 
 HEAT_METRICS = (
     ("J", "J, eq (17)"),

@@ -38,14 +38,14 @@ import time
 
 import numpy as np
 
-from .cli import AtomicDir, UserError, add_config_args, read_config, to_jsonable
+from .common import AtomicDir, UserError, add_config_args, read_config, to_jsonable
 
 
 def resolve_identify(section: dict, u_max: float) -> dict:
     """Validate `[identify]` strictly and fill defaults (the fields of
     `identification.IdentifySettings`); raises `UserError` naming `identify.<key>`."""
-    from .identification import IdentifySettings
-    from .schema import ConfigError, construct, read
+    from ..identification import IdentifySettings
+    from ..schema import ConfigError, construct, read
 
     try:
         out = read(IdentifySettings, section, "identify")
@@ -73,7 +73,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     cfg = read_config(args.config, args.set)
     if isinstance(cfg.get("identify"), dict) and cfg["identify"].get("kind", "nniol") == "lie":
-        from ._cli_identify_lie import run_lie  # issue 12: the Lie-derivative networks
+        from .identify_lie import run_lie  # issue 12: the Lie-derivative networks
 
         return run_lie(args, cfg)
     u_max = cfg["plant"]["u_max"]
@@ -81,9 +81,9 @@ def run(args) -> int:
 
     import jax.random as jr
 
-    from .config import build
-    from .identification import identify_solver, run_identification
-    from .params import ParameterError
+    from ..config import build
+    from ..identification import identify_solver, run_identification
+    from ..params import ParameterError
 
     scen = build(cfg)
     Ts = cfg["sim"]["Ts"]
@@ -123,7 +123,7 @@ def run(args) -> int:
         f"({time.time() - t_start:.0f} s)",
         flush=True,
     )
-    from .model_io import save_model
+    from ..model_io import save_model
 
     summary = out["summary"]
     with AtomicDir(args.out) as tmp:
@@ -157,6 +157,6 @@ def to_jsonable_tree(x):
 
 
 if __name__ == "__main__":
-    from .cli import main
+    from . import main
 
     sys.exit(main(["identify", *sys.argv[1:]]))

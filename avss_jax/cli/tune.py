@@ -37,15 +37,15 @@ import time
 
 import numpy as np
 
-from .cli import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
-from .config import ConfigError
-from .schema import construct, keys_of, read
+from ..config import ConfigError
+from ..schema import construct, keys_of, read
+from .common import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
 
 
 def resolve_tune(cfg: dict) -> dict:
     """Validate `cfg["tune"]` strictly and fill in defaults: the keys of `TuneConfig` and of
     `TuneSettings` (one table). Raises `ConfigError` naming `tune.<key>`."""
-    from .tune import TuneConfig, TuneSettings
+    from ..tune import TuneConfig, TuneSettings
 
     raw = cfg.get("tune", {})
     if not isinstance(raw, dict):
@@ -115,9 +115,8 @@ def _finite_max(a):
 def run(args) -> int:
     import jax.numpy as jnp
 
-    from .plotting import control_figure, travel_figure
-    from .poles import PoleParam
-    from .tune import (
+    from ..poles import PoleParam
+    from ..tune import (
         Problem,
         TuneSettings,
         Validation,
@@ -129,6 +128,7 @@ def run(args) -> int:
         tune,
         validate,
     )
+    from .plotting import control_figure, loss_figure, travel_figure
 
     cfg, scen = read_config(args.config, args.set, scenario=True)
     t = resolve_tune(cfg)
@@ -245,7 +245,7 @@ def run(args) -> int:
             json.dump({"before": before, "after": after, "selection": selection}, f, indent=2)
         fig_dir = os.path.join(tmp, "figures")
         os.makedirs(fig_dir)
-        _loss_figure(res.history, os.path.join(fig_dir, "loss.png"), res.best_iteration)
+        loss_figure(res.history, os.path.join(fig_dir, "loss.png"), res.best_iteration)
         sols = {"before": trajectory(base, res.theta0), "after": trajectory(base, res.theta)}
         tt = np.asarray(sols["before"].t)
         travel_figure(
@@ -310,22 +310,3 @@ def _write_history(path, history, param, sky=False):
             re, im = param.poles(jnp.asarray(row["theta"][: param.n_params]))
             pf = [math.exp(v) for v in row["theta"][param.n_params :]] if n_extra else []
             w.writerow([row[k] for k in keys] + [float(v) for v in re] + [float(v) for v in im] + pf)
-
-
-def _loss_figure(history, path, selected=None):
-    import matplotlib.pyplot as plt
-
-    it = [r["iteration"] for r in history]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.semilogy(it, [r["loss"] for r in history], label="objective")
-    ax.semilogy(it, [r["J"] for r in history], label="J (smooth plant)")
-    if "val_J_mean" in history[0]:
-        ax.semilogy(it, [r["val_J_mean"] for r in history], label="J (exact plant, validation mean)")
-    if selected is not None:
-        ax.axvline(selected, color="k", ls=":", lw=1, label=f"selected (iteration {selected})")
-    ax.set(xlabel="iteration", ylabel="loss", title="Tuning history")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)

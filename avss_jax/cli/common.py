@@ -1,30 +1,14 @@
-"""The `avss` command line. Edge code: parses arguments, reads and writes files, draws figures.
-
-Every user error (bad config, missing or corrupt file, unusable `--out`, bad arguments) is one
-line on stderr and exit code 2, with no traceback and no output folder left behind. SIGINT exits
-130 ("avss: interrupted"), SIGTERM and SIGHUP 128 + the signal number ("avss: terminated"), and
-the temporary folder is removed on every exit that Python sees.
-
-Output folders (`AtomicDir`): everything is written into `.avss-tmp-PID-XXXX/` beside `--out`,
-which becomes `--out` only when complete. A folder written by avss carries a `.avss` marker file;
-`avss run`, `identify` and `tune` refuse an `--out` that is a file, lies under a file, is not
-writable, is empty, or is a non-empty folder without that marker, before any work (`check_out`),
-and replace a marked folder as a whole (the old one is removed after the new one is complete). A
-`.avss-tmp-PID-*` folder whose process is dead (a SIGKILL) is removed by the next run into the
-same parent.
-"""
+"""What every `avss` command shares: reading a config, one-line user errors, JSON of metrics,
+and the atomic output folders (`AtomicDir`, see `avss_jax.cli`)."""
 
 from __future__ import annotations
 
-import argparse
 import atexit
-import json
 import math
 import os
 import re
 import shutil
 import signal
-import sys
 import tempfile
 import threading
 import tomllib
@@ -32,7 +16,7 @@ import tomllib
 import numpy as np
 import tomli_w
 
-from .config import ConfigError, absolutize_paths, apply_set, resolve_build
+from ..config import absolutize_paths, apply_set, resolve_build
 
 
 class UserError(Exception):
@@ -90,7 +74,7 @@ def to_jsonable(v):
 
 
 def metrics_to_json(m: dict) -> dict:
-    from .simulate import STATUS_NAMES
+    from ..simulate import STATUS_NAMES
 
     out = {k: to_jsonable(v) for k, v in m.items()}
     out["status"] = STATUS_NAMES[int(m["status"])]
@@ -286,107 +270,6 @@ def write_toml(path: str, cfg: dict):
         tomli_w.dump(cfg, f)
 
 
-def cmd_run(args) -> int:
-    import jax
-
-    from .ensemble import evaluate_members, perturb, spread
-    from .experiment import evaluate_jit
-    from .metrics import step_metrics
-    from .report import table4_markdown
-
-    step_metrics = jax.jit(step_metrics)  # one cached executable, not ~400 eager ops (issue 15)
-
-    sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
-    cfg, scen = read_config(args.config, sets, scenario=True)
-    ens = cfg["ensemble"]
-    members = perturb(scen.plant, ens["n"], ens["rel"], ens["seed"]) if ens["n"] > 0 else None
-    results = {}
-    for name, ctrl in scen.controllers.items():
-        sol, m = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
-        mm = metrics_to_json(m)
-        if members is not None:
-            mem = evaluate_members(*members, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
-            mm["ensemble"] = dict(
-                spread(mem, bool(m["meets_requirements"])), rel=ens["rel"], seed=ens["seed"]
-            )
-        rise, over, sse = step_metrics(
-            sol.t,
-            sol.y,
-            scen.reference,
-            scen.sim.n_steps * scen.sim.Ts,
-            scen.metrics.step_window,
-            valid=np.arange(sol.t.shape[0]) < int(sol.k_fail),
-        )
-        mm["per_step"] = {
-            "t": to_jsonable(scen.reference.times),
-            "level": to_jsonable(scen.reference.levels),
-            "rise_time_s": to_jsonable(rise),
-            "overshoot_pct": to_jsonable(over),
-            "steady_state_error_pct": to_jsonable(sse),
-        }
-        results[name] = (sol, mm)
-        print(
-            f"[avss run] {name:>12s}: status={mm['status']:<18s} J={_fmt(mm['J'])} "
-            f"rise={_fmt(mm['rise_time_s'])} s overshoot={_fmt(mm['overshoot_pct'])} % "
-            f"peak|u|={_fmt(mm['control_peak_pct'])} %",
-            flush=True,
-        )
-        if members is not None:
-            e = mm["ensemble"]
-            rng = lambda k: f"{_fmt(e[k]['min']).strip()}..{_fmt(e[k]['max']).strip()}"  # noqa: E731
-            print(
-                f"[avss run] {'':>12s}  ensemble of {e['n']} (rel {e['rel']:g}): J {rng('J')}, "
-                f"rise {rng('rise_time_s')} s, overshoot {rng('overshoot_pct')} %, "
-                f"{e['n_meet']}/{e['n']} meet the requirements: {e['verdict']}",
-                flush=True,
-            )
-    passive = [c["name"] for c in cfg["controllers"] if c["kind"] == "passive"]
-    if passive:  # issue 17: comfort and road holding relative to the passive baseline
-        from .metrics import ratios_to_passive
-
-        base = results[passive[0]][1]
-        for name, (_, mm) in results.items():
-            ratio = ratios_to_passive({k: v for k, v in mm.items() if v is not None}, base)
-            mm["ratio_to_passive"] = {"passive": passive[0], **{k: to_jsonable(v) for k, v in ratio.items()}}
-    first = next(iter(results.values()))[0]
-    with AtomicDir(args.out) as tmp:
-        write_toml(os.path.join(tmp, "config.toml"), cfg)
-        arrays = {
-            "t": np.asarray(first.t),
-            "w": np.asarray(first.w),
-            "y_ref": np.asarray(first.y_ref),
-        }
-        for name, (sol, _) in results.items():
-            arrays[f"{name}.x"] = np.asarray(sol.x)
-            arrays[f"{name}.y"] = np.asarray(sol.y)
-            arrays[f"{name}.u"] = np.asarray(sol.u)
-        np.savez(os.path.join(tmp, "trajectories.npz"), **arrays)
-        with open(os.path.join(tmp, "metrics.json"), "w") as f:
-            json.dump({n: m for n, (_, m) in results.items()}, f, indent=2)
-        with open(os.path.join(tmp, "table4.md"), "w") as f:
-            f.write(table4_markdown({n: m for n, (_, m) in results.items()}, cfg))
-        from .plotting import write_run_figures  # matplotlib loads only to draw (issue 15)
-
-        write_run_figures(
-            tmp,
-            arrays["t"],
-            arrays["w"],
-            arrays["y_ref"],
-            {n: arrays[f"{n}.y"] for n in results},
-            {n: arrays[f"{n}.u"] for n in results},
-            float(scen.metrics.u_max),
-        )
-    print(f"[avss run] wrote {args.out}/ (config.toml, trajectories.npz, metrics.json, table4.md, figures/)")
-    return 0
-
-
-def _fmt(v):
-    return "   n/a" if v is None else f"{v:.4g}"
-
-
-COMMANDS = {"run": cmd_run}
-
-
 def add_config_args(p, config_help: str, default_out: str, set_note: str = "") -> None:
     """The `CONFIG --out DIR --set SECTION.KEY=VALUE` arguments every subcommand shares."""
     p.add_argument("config", help=config_help)
@@ -398,112 +281,3 @@ def add_config_args(p, config_help: str, default_out: str, set_note: str = "") -
         metavar="SECTION.KEY=VALUE",
         help="override a config value (repeatable)" + (f"; {set_note}" if set_note else ""),
     )
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit 2): `avss: error: avss sweep: argument ...`.
-    Subparsers inherit the class (`add_subparsers` defaults `parser_class` to it)."""
-
-    def error(self, message):
-        message = " ".join(str(message).split())
-        self.exit(2, f"avss: error: {self.prog}: {message} (see {self.prog} --help)\n")
-
-
-def make_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="avss", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"avss {_version()}")
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("run", help="run a config's scenario for each of its controllers")
-    add_config_args(p, "TOML config file", "results/run", "controllers.NAME.KEY for controllers")
-    p.add_argument(
-        "--ensemble",
-        type=int,
-        metavar="N",
-        help="also run each controller under N perturbations of the plant and initial state "
-        "(ensemble.rel, default 1e-9 relative) and report each metric's spread (= --set ensemble.n=N)",
-    )
-    for name, module in _plugins().items():
-        module.add_parser(sub)
-        COMMANDS[name] = module.run
-    return parser
-
-
-def _plugins() -> dict:
-    """The other subcommands, one module each: `avss_jax/_cli_<name>.py` defines
-    `add_parser(subparsers)` and `run(args) -> int` (and raises `UserError`/`ConfigError`)."""
-    import importlib
-
-    found = {}
-    for name in ("identify", "sweep", "tune"):
-        try:
-            found[name] = importlib.import_module(f"avss_jax._cli_{name}")
-        except ModuleNotFoundError as e:
-            if e.name != f"avss_jax._cli_{name}":
-                raise
-    return found
-
-
-# Commands whose `--out` `main` checks before any work; `sweep` checks its own (it resumes
-# into an existing folder).
-CHECK_OUT = ("run", "identify", "tune")
-
-
-def _preload_plotting():
-    try:
-        from . import plotting  # noqa: F401
-    except Exception:  # the import in `cmd_run` reports it
-        pass
-
-
-def _raise_terminated(signum, frame):
-    raise Terminated(signum)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """The `avss` entry point. **Returns:** the exit code (0, 2 for a user error, 130 for
-    SIGINT, 128 + N for SIGTERM/SIGHUP); `--help`, `--version` and argument errors return
-    argparse's code instead of raising `SystemExit`."""
-    parser = make_parser()
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as e:
-        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
-    handlers = {}
-    if threading.current_thread() is threading.main_thread():
-        for s in (signal.SIGTERM, signal.SIGHUP):
-            handlers[s] = signal.signal(s, _raise_terminated)
-    try:
-        from . import _runtime
-
-        if _runtime.STATE.get("error"):
-            raise UserError(_runtime.STATE["error"])
-        if _runtime.is_cli():  # not for `main([...])` called from Python: its JAX is the caller's
-            _runtime.configure_cache()
-        if args.command in CHECK_OUT and hasattr(args, "out"):
-            check_out(args.out)
-        if args.command != "sweep":  # `avss sweep` says it once its processes have joined
-            print(f"[avss {args.command}] {_runtime.describe()}", flush=True)
-        if args.command == "run" and _runtime.is_cli():
-            # matplotlib takes ~1 s to import: load it beside the JAX work (which releases the
-            # GIL while it compiles, loads and runs); `cmd_run`'s own import then finds it.
-            threading.Thread(target=_preload_plotting, daemon=True).start()
-        return COMMANDS[args.command](args)
-    except (ConfigError, UserError) as e:
-        print(f"avss: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("avss: interrupted", file=sys.stderr)
-        return 130
-    except Terminated as e:
-        print(f"avss: terminated ({signal.Signals(e.args[0]).name})", file=sys.stderr)
-        return 128 + e.args[0]
-    except OSError as e:  # e.g. the disk filled up while writing: one line, not a traceback
-        print(f"avss: error: {e}", file=sys.stderr)
-        return 1
-    finally:
-        for s, h in handlers.items():
-            signal.signal(s, h)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,119 @@
+"""The `avss` command line. Edge code: parses arguments, reads and writes files, draws figures.
+
+Every user error (bad config, missing or corrupt file, unusable `--out`, bad arguments) is one
+line on stderr and exit code 2, with no traceback and no output folder left behind. SIGINT exits
+130 ("avss: interrupted"), SIGTERM and SIGHUP 128 + the signal number ("avss: terminated"), and
+the temporary folder is removed on every exit that Python sees.
+
+Output folders (`AtomicDir`): everything is written into `.avss-tmp-PID-XXXX/` beside `--out`,
+which becomes `--out` only when complete. A folder written by avss carries a `.avss` marker file;
+`avss run`, `identify` and `tune` refuse an `--out` that is a file, lies under a file, is not
+writable, is empty, or is a non-empty folder without that marker, before any work (`check_out`),
+and replace a marked folder as a whole (the old one is removed after the new one is complete). A
+`.avss-tmp-PID-*` folder whose process is dead (a SIGKILL) is removed by the next run into the
+same parent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import tempfile as tempfile  # noqa: F401  (the tests patch cli.tempfile.mkdtemp)
+import threading
+
+from ..schema import ConfigError
+from . import identify, run, sweep, tune
+from .common import AtomicDir as AtomicDir
+from .common import Terminated as Terminated
+from .common import UserError as UserError
+from .common import _version as _version
+from .common import check_out as check_out
+from .common import metrics_to_json as metrics_to_json
+from .common import read_config as read_config
+from .common import to_jsonable as to_jsonable
+from .common import write_toml as write_toml
+
+# The subcommands, one module each: `add_parser(subparsers)` and `run(args) -> int` (raising
+# `UserError`/`ConfigError` for the user's mistakes).
+COMMANDS = {"run": run, "identify": identify, "sweep": sweep, "tune": tune}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit 2): `avss: error: avss sweep: argument ...`.
+    Subparsers inherit the class (`add_subparsers` defaults `parser_class` to it)."""
+
+    def error(self, message):
+        message = " ".join(str(message).split())
+        self.exit(2, f"avss: error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
+def make_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="avss", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"avss {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for module in COMMANDS.values():
+        module.add_parser(sub)
+    return parser
+
+
+# Commands whose `--out` `main` checks before any work; `sweep` checks its own (it resumes
+# into an existing folder).
+CHECK_OUT = ("run", "identify", "tune")
+
+
+def _preload_plotting():
+    try:
+        from . import plotting  # noqa: F401
+    except Exception:  # the import in `cmd_run` reports it
+        pass
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated(signum)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The `avss` entry point. **Returns:** the exit code (0, 2 for a user error, 130 for
+    SIGINT, 128 + N for SIGTERM/SIGHUP); `--help`, `--version` and argument errors return
+    argparse's code instead of raising `SystemExit`."""
+    parser = make_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for s in (signal.SIGTERM, signal.SIGHUP):
+            handlers[s] = signal.signal(s, _raise_terminated)
+    try:
+        from .. import _runtime
+
+        if _runtime.STATE.get("error"):
+            raise UserError(_runtime.STATE["error"])
+        if _runtime.is_cli():  # not for `main([...])` called from Python: its JAX is the caller's
+            _runtime.configure_cache()
+        if args.command in CHECK_OUT and hasattr(args, "out"):
+            check_out(args.out)
+        if args.command != "sweep":  # `avss sweep` says it once its processes have joined
+            print(f"[avss {args.command}] {_runtime.describe()}", flush=True)
+        if args.command == "run" and _runtime.is_cli():
+            # matplotlib takes ~1 s to import: load it beside the JAX work (which releases the
+            # GIL while it compiles, loads and runs); `cmd_run`'s own import then finds it.
+            threading.Thread(target=_preload_plotting, daemon=True).start()
+        return COMMANDS[args.command].run(args)
+    except (ConfigError, UserError) as e:
+        print(f"avss: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("avss: interrupted", file=sys.stderr)
+        return 130
+    except Terminated as e:
+        print(f"avss: terminated ({signal.Signals(e.args[0]).name})", file=sys.stderr)
+        return 128 + e.args[0]
+    except OSError as e:  # e.g. the disk filled up while writing: one line, not a traceback
+        print(f"avss: error: {e}", file=sys.stderr)
+        return 1
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)

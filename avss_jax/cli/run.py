@@ -1,0 +1,121 @@
+"""`avss run CONFIG`: every controller of a config on its scenario (and its ensemble), with
+Table 4, the metrics, the trajectories and the figures."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from .common import AtomicDir, add_config_args, metrics_to_json, read_config, to_jsonable, write_toml
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("run", help="run a config's scenario for each of its controllers")
+    add_config_args(p, "TOML config file", "results/run", "controllers.NAME.KEY for controllers")
+    p.add_argument(
+        "--ensemble",
+        type=int,
+        metavar="N",
+        help="also run each controller under N perturbations of the plant and initial state "
+        "(ensemble.rel, default 1e-9 relative) and report each metric's spread (= --set ensemble.n=N)",
+    )
+
+
+def run(args) -> int:
+    import jax
+
+    from ..ensemble import evaluate_members, perturb, spread
+    from ..experiment import evaluate_jit
+    from ..metrics import step_metrics
+    from .report import table4_markdown
+
+    step_metrics = jax.jit(step_metrics)  # one cached executable, not ~400 eager ops (issue 15)
+
+    sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
+    cfg, scen = read_config(args.config, sets, scenario=True)
+    ens = cfg["ensemble"]
+    members = perturb(scen.plant, ens["n"], ens["rel"], ens["seed"]) if ens["n"] > 0 else None
+    results = {}
+    for name, ctrl in scen.controllers.items():
+        sol, m = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+        mm = metrics_to_json(m)
+        if members is not None:
+            mem = evaluate_members(*members, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+            mm["ensemble"] = dict(
+                spread(mem, bool(m["meets_requirements"])), rel=ens["rel"], seed=ens["seed"]
+            )
+        rise, over, sse = step_metrics(
+            sol.t,
+            sol.y,
+            scen.reference,
+            scen.sim.n_steps * scen.sim.Ts,
+            scen.metrics.step_window,
+            valid=np.arange(sol.t.shape[0]) < int(sol.k_fail),
+        )
+        mm["per_step"] = {
+            "t": to_jsonable(scen.reference.times),
+            "level": to_jsonable(scen.reference.levels),
+            "rise_time_s": to_jsonable(rise),
+            "overshoot_pct": to_jsonable(over),
+            "steady_state_error_pct": to_jsonable(sse),
+        }
+        results[name] = (sol, mm)
+        print(
+            f"[avss run] {name:>12s}: status={mm['status']:<18s} J={_fmt(mm['J'])} "
+            f"rise={_fmt(mm['rise_time_s'])} s overshoot={_fmt(mm['overshoot_pct'])} % "
+            f"peak|u|={_fmt(mm['control_peak_pct'])} %",
+            flush=True,
+        )
+        if members is not None:
+            e = mm["ensemble"]
+            rng = lambda k: f"{_fmt(e[k]['min']).strip()}..{_fmt(e[k]['max']).strip()}"  # noqa: E731
+            print(
+                f"[avss run] {'':>12s}  ensemble of {e['n']} (rel {e['rel']:g}): J {rng('J')}, "
+                f"rise {rng('rise_time_s')} s, overshoot {rng('overshoot_pct')} %, "
+                f"{e['n_meet']}/{e['n']} meet the requirements: {e['verdict']}",
+                flush=True,
+            )
+    passive = [c["name"] for c in cfg["controllers"] if c["kind"] == "passive"]
+    if passive:  # issue 17: comfort and road holding relative to the passive baseline
+        from ..metrics import ratios_to_passive
+
+        base = results[passive[0]][1]
+        for name, (_, mm) in results.items():
+            ratio = ratios_to_passive({k: v for k, v in mm.items() if v is not None}, base)
+            mm["ratio_to_passive"] = {"passive": passive[0], **{k: to_jsonable(v) for k, v in ratio.items()}}
+    first = next(iter(results.values()))[0]
+    with AtomicDir(args.out) as tmp:
+        write_toml(os.path.join(tmp, "config.toml"), cfg)
+        arrays = {
+            "t": np.asarray(first.t),
+            "w": np.asarray(first.w),
+            "y_ref": np.asarray(first.y_ref),
+        }
+        for name, (sol, _) in results.items():
+            arrays[f"{name}.x"] = np.asarray(sol.x)
+            arrays[f"{name}.y"] = np.asarray(sol.y)
+            arrays[f"{name}.u"] = np.asarray(sol.u)
+        np.savez(os.path.join(tmp, "trajectories.npz"), **arrays)
+        with open(os.path.join(tmp, "metrics.json"), "w") as f:
+            json.dump({n: m for n, (_, m) in results.items()}, f, indent=2)
+        with open(os.path.join(tmp, "table4.md"), "w") as f:
+            f.write(table4_markdown({n: m for n, (_, m) in results.items()}, cfg))
+        from .plotting import write_run_figures  # matplotlib loads only to draw (issue 15)
+
+        write_run_figures(
+            tmp,
+            arrays["t"],
+            arrays["w"],
+            arrays["y_ref"],
+            {n: arrays[f"{n}.y"] for n in results},
+            {n: arrays[f"{n}.u"] for n in results},
+            float(scen.metrics.u_max),
+        )
+    print(f"[avss run] wrote {args.out}/ (config.toml, trajectories.npz, metrics.json, table4.md, figures/)")
+    return 0
+
+
+def _fmt(v):
+    return "   n/a" if v is None else f"{v:.4g}"
