@@ -211,7 +211,15 @@ def _structure_from(sidecar: dict[str, Any], json_path: Path) -> NNIOLStructure:
 
 
 def load_model(path: str | Path, *, structure: NNIOLStructure | None = None) -> NNIOLModel:
-    """Load a model written by `save_model`, verifying it on the way.
+    """Load a model written by `save_model`, verifying it on the way (`read_model` without the
+    sidecar)."""
+    return read_model(path, structure=structure)[0]
+
+
+def read_model(
+    path: str | Path, *, structure: NNIOLStructure | None = None
+) -> tuple[NNIOLModel, dict[str, Any]]:
+    """Load a model written by `save_model`, verifying it on the way, and its parsed sidecar.
 
     **Arguments:**
 
@@ -220,7 +228,8 @@ def load_model(path: str | Path, *, structure: NNIOLStructure | None = None) -> 
 
     **Returns:**
 
-    The `NNIOLModel`.
+    `(model, sidecar)`: the `NNIOLModel` and the sidecar's JSON object (its `config` holds the
+    training settings, e.g. `Ts_model`).
 
     **Raises:**
 
@@ -267,4 +276,4 @@ def load_model(path: str | Path, *, structure: NNIOLStructure | None = None) -> 
         value = float(getattr(model.scaling, k))
         if k not in stored or not np.isclose(stored[k], value, rtol=1e-6, atol=0.0):
             raise ModelFileError(f"{json_path}: scaling {k} disagrees with {eqx_path.name}")
-    return model
+    return model, sidecar

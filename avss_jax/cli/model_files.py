@@ -11,7 +11,6 @@ scenario again reads each file once.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -27,7 +26,7 @@ def load(kind: str, key: str, path: str):
         from ..model_io_lie import load_lie as read
     else:
         from ..model_io import ModelFileError, model_paths
-        from ..model_io import load_model as read
+        from ..model_io import read_model as read
 
     eqx_path, json_path = model_paths(path)
     try:
@@ -43,11 +42,8 @@ def load(kind: str, key: str, path: str):
     if kind == "lie":
         out = (model, None)
     else:
-        try:
-            meta = json.loads(json_path.read_text()).get("config", {})
-        except (OSError, ValueError, AttributeError) as e:
-            raise ConfigError(f"{key}: {json_path}: cannot read the sidecar ({e})") from None
-        Ts_model = sidecar_Ts_model(meta)
+        model, sidecar = model  # the sidecar `read_model` has parsed and verified
+        Ts_model = sidecar_Ts_model(sidecar.get("config", {}))
         if isinstance(Ts_model, str):
             raise ConfigError(f"{key}: {json_path}: {Ts_model}")
         out = (model, Ts_model)
