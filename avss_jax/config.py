@@ -38,16 +38,12 @@ from .controllers.nnfbl import NNFBLConfig
 from .controllers.nnfbl_continuous import NNFBLContinuousConfig
 from .controllers.npc import NPCConfig
 from .controllers.pid import PID
-from .ensemble import MAX_ENSEMBLE as MAX_ENSEMBLE
 from .ensemble import EnsembleSettings
 from .metrics import MetricSettings
 from .params import ParameterError, PlantParams
 from .reference import StepSequence
 from .roads import AbstractRoad, Bump, Flat, ISO8608Road, Sine, Step
 from .schema import ConfigError, construct, keys_of, read
-from .simulate import MAX_N_SUB as MAX_N_SUB
-from .simulate import MAX_SAMPLES as MAX_SAMPLES
-from .simulate import MAX_SOLVER_STEPS as MAX_SOLVER_STEPS
 from .simulate import Simulator
 
 __all__ = ["ConfigError", "Scenario", "resolve", "resolve_build", "build", "apply_set", "absolutize_paths"]
@@ -85,10 +81,6 @@ SECTION_NAMES = (
     "controllers",
     *FOREIGN_SECTIONS,
 )
-
-
-def _context_keys(cls) -> tuple[str, ...]:
-    return getattr(cls, "CONTEXT_KEYS", ())
 
 
 def key_class(cfg: dict, key: str):
@@ -263,10 +255,11 @@ class Scenario:
 
 
 def _make(cls, table: dict, where: str, context: dict | None = None):
-    """The instance of `cls` from a resolved table: keys of `CONTEXT_KEYS` left unset take the
-    context's value; a class with `build` (a config of another class) is built."""
+    """The instance of `cls` from a resolved table, keys of its `CONTEXT_KEYS` left unset taking
+    the context's value (a controller config class keeps them unset: its `build` reads
+    `BuildContext`)."""
     values = {k: v for k, v in table.items() if k not in ("kind", "name")}
-    for k in _context_keys(cls):
+    for k in getattr(cls, "CONTEXT_KEYS", ()):
         if values.get(k) is None and not issubclass(cls, AbstractControllerConfig):
             values[k] = (context or {})[k]
     return construct(cls, where, **values)
