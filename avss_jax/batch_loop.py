@@ -39,6 +39,8 @@ from .simulate import Simulator, Status, _advance
 __all__ = ["loop_metrics", "batch_metrics", "batch_axes", "J_KEYS", "FULL_KEYS"]
 
 J_KEYS = ("J", "J_partial", "status", "k_fail")
+MAX_KEYS = ("u_peak", "acc_peak", "y_peak", "load_peak")  # the carry's maxima and sums (`full`)
+SUM_KEYS = ("u2", "acc2", "defl2")
 FULL_KEYS = J_KEYS + (
     "control_peak_pct",
     "control_rms",
@@ -251,9 +253,40 @@ def batch_metrics(
     )
     static = (plant.ms + plant.mu) * 9.81
 
+    # Software-pipelined: step k's failure check (finite and within the travel limit at
+    # x_{k+1}) and its contribution to the sums are resolved at the start of iteration k + 1,
+    # on the carried state, and the last one after the scan. Checked inside the step, every
+    # consumer of the RK4 result (the check, the sums, the carry) was a fusion that recomputed
+    # the RK4 combination, the largest kernels of the loop in the profile. The state is not
+    # frozen after a failure (`simulate` keeps the last finite state): nothing reads it then
+    # (status, k_fail, the sums and the controller state are frozen, the input applied is 0).
+    def resolve(x, status, k_fail, acc, pend):
+        alive = pend["alive"]
+        finite = jnp.all(jnp.isfinite(x), axis=0)
+        code = jnp.where(
+            ~pend["u_ok"],
+            Status.CONTROLLER_FAILURE,
+            jnp.where(
+                ~finite,
+                Status.NONFINITE,
+                jnp.where(jnp.abs(x[1] - x[0]) > sim.travel_limit, Status.TRAVEL_LIMIT, Status.OK),
+            ),
+        )
+        fail_now = alive & (code != Status.OK)
+        valid = alive & ~fail_now
+        status = jnp.where(alive, code, status).astype(status.dtype)
+        k_fail = jnp.where(fail_now, pend["k"].astype(k_fail.dtype), k_fail)
+        new = {"J": acc["J"] + jnp.where(valid, pend["J"], 0.0), "count": acc["count"] + valid}
+        for name in MAX_KEYS if full else ():
+            new[name] = jnp.where(valid, jnp.maximum(acc[name], pend[name]), acc[name])
+        for name in SUM_KEYS if full else ():
+            new[name] = acc[name] + jnp.where(valid, pend[name], 0.0)
+        return status, k_fail, new
+
     def body(carry, kr):
         k, r = kr
-        x, cstate, status, k_fail, acc = carry
+        x, cstate, status, k_fail, acc, pend = carry
+        status, k_fail, acc = resolve(x, status, k_fail, acc, pend)
         t = k * sim.Ts
         y = x[1] - x[0]
         w = road_at(t)
@@ -261,39 +294,33 @@ def batch_metrics(
         u, cstate_next = vstep(controller, cstate, alive, t, y, x, jnp.broadcast_to(w, (B,)), r)
         u_ok = jnp.isfinite(u)
         u_applied = jnp.where(alive & u_ok, u, 0.0)
-        x_new = rk4(t, x, u_applied)
-        finite = jnp.all(jnp.isfinite(x_new), axis=0)
-        code = jnp.select(
-            [~u_ok, ~finite, jnp.abs(x_new[1] - x_new[0]) > sim.travel_limit],
-            [Status.CONTROLLER_FAILURE, Status.NONFINITE, Status.TRAVEL_LIMIT],
-            Status.OK,
-        )
-        fail_now = alive & (code != Status.OK)
-        valid = alive & ~fail_now
-        status_new = jnp.where(alive, code, status).astype(status.dtype)
-        k_fail = jnp.where(fail_now, k.astype(k_fail.dtype), k_fail)
-        keep = alive & finite & u_ok
-        x_next = jnp.where(keep, x_new, x)
+        x_next = rk4(t, x, u_applied)
         err = ((y - r) / settings.y_max) ** 2 + (u_applied / settings.u_max) ** 2
-        new = {"J": acc["J"] + jnp.where(valid, err, 0.0), "count": acc["count"] + valid}
+        pend = {"alive": alive, "u_ok": u_ok, "k": jnp.broadcast_to(k, (B,)), "J": err}
         if full:
             susp, act = _forces(x, plant)
             body_acc = (susp + act) / plant.ms
             defl = x[1] - w
-            for name, v in (
-                ("u_peak", jnp.abs(u_applied)),
-                ("acc_peak", jnp.abs(body_acc)),
-                ("y_peak", jnp.abs(y)),
-                ("load_peak", jnp.abs(plant.kt * defl) / static),
-            ):
-                new[name] = jnp.where(valid, jnp.maximum(acc[name], v), acc[name])
-            for name, v in (("u2", u_applied**2), ("acc2", body_acc**2), ("defl2", defl**2)):
-                new[name] = acc[name] + jnp.where(valid, v, 0.0)
-        return (x_next, cstate_next, status_new, k_fail, new), None
+            pend.update(
+                u_peak=jnp.abs(u_applied),
+                acc_peak=jnp.abs(body_acc),
+                y_peak=jnp.abs(y),
+                load_peak=jnp.abs(plant.kt * defl) / static,
+                u2=u_applied**2,
+                acc2=body_acc**2,
+                defl2=defl**2,
+            )
+        pend = {key: jnp.broadcast_to(v, (B,)) for key, v in pend.items()}
+        return (x_next, cstate_next, status, k_fail, acc, pend), None
 
     ks = jnp.arange(n)
     rs = jax.vmap(reference)(ks * sim.Ts)
-    (x, cfinal, status, k_fail, acc), _ = jax.lax.scan(body, carry0, (ks, rs), unroll=unroll)
+    pend0 = {"alive": jnp.zeros(B, bool), "u_ok": jnp.ones(B, bool), "k": jnp.zeros(B, ks.dtype)}
+    pend0.update({key: zero for key in ("J",) + ((MAX_KEYS + SUM_KEYS) if full else ())})
+    (x, cfinal, status, k_fail, acc, pend), _ = jax.lax.scan(
+        body, carry0 + (pend0,), (ks, rs), unroll=unroll
+    )
+    status, k_fail, acc = resolve(x, status, k_fail, acc, pend)
     counters = jax.vmap(lambda c, s: c.counters(s), in_axes=(ctrl_axes, 0))(controller, cfinal)
     return _finish(acc, status, k_fail, counters, settings, full)
 
