@@ -317,9 +317,7 @@ def batch_metrics(
     rs = jax.vmap(reference)(ks * sim.Ts)
     pend0 = {"alive": jnp.zeros(B, bool), "u_ok": jnp.ones(B, bool), "k": jnp.zeros(B, ks.dtype)}
     pend0.update({key: zero for key in ("J",) + ((MAX_KEYS + SUM_KEYS) if full else ())})
-    (x, cfinal, status, k_fail, acc, pend), _ = jax.lax.scan(
-        body, carry0 + (pend0,), (ks, rs), unroll=unroll
-    )
+    (x, cfinal, status, k_fail, acc, pend), _ = jax.lax.scan(body, carry0 + (pend0,), (ks, rs), unroll=unroll)
     status, k_fail, acc = resolve(x, status, k_fail, acc, pend)
     counters = jax.vmap(lambda c, s: c.counters(s), in_axes=(ctrl_axes, 0))(controller, cfinal)
     return _finish(acc, status, k_fail, counters, settings, full)

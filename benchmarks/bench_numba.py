@@ -7,7 +7,8 @@ with `@njit(parallel=True)` and `prange`; the FBL's Lie derivatives in closed fo
 run the default loop: 5 s, Ts = 1 ms, one RK4 step per sample, the exact plant, the eq (5) bump,
 the FBL with the fast poles of `bench_trajectory`.
 
-Everything runs in one child process that sees every core: JAX with
+Everything runs in a child process that sees every core, one per XLA instruction-set setting
+(`child`: avss_jax's default SSE4.2 cap, and `AVSS_XLA_ISA=native`): JAX with
 `--xla_force_host_platform_device_count = os.cpu_count()` host devices (the batch sharded over
 them), Numba with its default thread pool (one thread per core). Each timing is a median over
 interleaved repeats (JAX, Numba, JAX, Numba, ...), and each ratio a ratio of those medians, so
@@ -36,7 +37,7 @@ import sys
 from . import target
 
 _CHILD = r"""
-import dataclasses, json, statistics, sys, time
+import dataclasses, json, os, statistics, sys, time
 import numpy as np
 import jax, jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
@@ -45,7 +46,8 @@ from avss_jax.batch_loop import batch_axes, batch_metrics, loop_metrics
 from benchmarks import numba_peer as N
 from benchmarks.bench_trajectory import scenario
 
-quick = json.loads(sys.argv[1])
+quick, full_paths = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+from avss_jax import _runtime
 B = 4096
 reps1 = 15 if quick else 40
 repsB = 3 if quick else 7
@@ -61,7 +63,8 @@ A, Bv, Ad, Bd = (np.asarray(m) for m in fbl.prefilter.matrices(Ts))
 K_ = np.concatenate([np.asarray(fbl.coeffs), [float(fbl.g_floor), float(fbl.u_max)]])
 Ar = np.concatenate([A[3], [Bv[3]]])
 M_ = N.plant_vector(fbl.model)
-out = {"devices": len(jax.devices()), "numba_threads": None, "B": B}
+out = {"devices": len(jax.devices()), "numba_threads": None, "B": B, "xla_isa": _runtime.STATE.get("isa"),
+       "xla_flags": os.environ.get("XLA_FLAGS", "")}
 import numba
 out["numba_threads"] = numba.config.NUMBA_NUM_THREADS
 
@@ -126,23 +129,25 @@ for name, c in (("pid", pid), ("fbl", fbl)):
             return jnp.mean(((s.y - s.y_ref) / 0.1) ** 2 + (s.u / p.u_max) ** 2), s.status
         return jax.vmap(one)(ms)
     t0 = time.perf_counter(); fn = jax.jit(new).lower(ms).compile(); comp_new = time.perf_counter() - t0
-    fo = jax.jit(old).lower(ms).compile()
+    fo = jax.jit(old).lower(ms).compile() if full_paths else None
     if name == "pid":
         nb = lambda: N.pid_batch(P_, ms_np, R_(road), C_, r, Ts, 0.1, 0.1)
     else:
         nb = lambda: N.fbl_batch(P_, M_, ms_np, R_(road), K_, Ar, Ad, Bd, r, Ts, 0.1, 0.1)
     t0 = time.perf_counter(); Jn, sn = nb(); comp_nb = time.perf_counter() - t0
-    Jnew, snew = (np.asarray(a) for a in fn(ms)); Jold, sold = (np.asarray(a) for a in fo(ms))
-    t = pairs({"jax_batch_metrics": lambda: jax.block_until_ready(fn(ms)),
-               "numba_prange": nb,
-               "jax_vmap_simulate": lambda: jax.block_until_ready(fo(ms))}, repsB)
+    Jnew, snew = (np.asarray(a) for a in fn(ms))
+    Jold, sold = (np.asarray(a) for a in fo(ms)) if full_paths else (Jnew, snew)
+    fns = {"jax_batch_metrics": lambda: jax.block_until_ready(fn(ms)), "numba_prange": nb}
+    if full_paths:
+        fns["jax_vmap_simulate"] = lambda: jax.block_until_ready(fo(ms))
+    t = pairs(fns, repsB)
     dJ = np.abs(Jnew - Jn)
     out[f"batch/{name}"] = {
         "time_s": t, "traj_per_s": {k: B / v["median"] for k, v in t.items()},
         "compile_s": {"jax_batch_metrics": comp_new, "numba_first_call": comp_nb},
         "shards": len(jax.jit(new)(ms)[0].sharding.device_set),
         "dJ_max": float(dJ.max()), "n_dJ_over_1e-8": int((dJ > 1e-8).sum()),
-        "dJ_jax_paths_max": float(np.abs(Jnew - Jold).max()),
+        "dJ_jax_paths_max": float(np.abs(Jnew - Jold).max()) if full_paths else None,
         "n_ok": [int((snew == 0).sum()), int((sn == 0).sum()), int((sold == 0).sum())],
     }
     print(name, "batch", out[f"batch/{name}"]["traj_per_s"], file=sys.stderr, flush=True)
@@ -150,14 +155,27 @@ print("JSON" + json.dumps(out))
 """
 
 
-def child(quick: bool) -> dict:
+ISAS = ("default", "native")  # the child's XLA CPU instruction set: avss_jax's cap, or lifted
+
+
+def child(quick: bool, isa: str = "default", full_paths: bool = True) -> dict:
+    """One child process. `isa`: `"default"`, avss_jax's own setting (`_runtime`: XLA's CPU
+    code capped at SSE4.2, no FMA, for the same bits on every x86-64 machine), or `"native"`
+    (`AVSS_XLA_ISA=native`: XLA compiles for this CPU, as Numba always does). The setting acts
+    when avss_jax is imported, so each needs its own process; a `--xla_cpu_max_isa` inherited
+    in `XLA_FLAGS` (the parent imported avss_jax) is removed first. `full_paths`: also time
+    `vmap(simulate)`."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ)
-    flags = env.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_cpu_max_isa")]
+    if not any("xla_force_host_platform_device_count" in f for f in flags):
+        flags.append(f"--xla_force_host_platform_device_count={os.cpu_count()}")
+    env["XLA_FLAGS"] = " ".join(flags)
+    env.pop("AVSS_XLA_ISA", None)
+    if isa == "native":
+        env["AVSS_XLA_ISA"] = "native"
     proc = subprocess.run(
-        [sys.executable, "-c", _CHILD, json.dumps(quick)],
+        [sys.executable, "-c", _CHILD, json.dumps(quick), json.dumps(full_paths)],
         capture_output=True,
         text=True,
         cwd=root,
@@ -170,52 +188,71 @@ def child(quick: bool) -> dict:
     return json.loads(line[0][4:])
 
 
+LABEL = {"default": "capped SSE4.2 (default)", "native": "native ISA (AVSS_XLA_ISA=native)"}
+
+
 def run(quick: bool = True) -> dict:
+    """Both instruction-set settings of JAX (`child`), each against Numba in its own process.
+    Rows and targets name the setting: the plain target names are the default (capped) JAX,
+    `*.native_isa` the lifted one; Numba compiles for the native ISA in both."""
     import importlib.util
 
     if importlib.util.find_spec("numba") is None:
         msg = 'numba is not installed: pip install -e ".[bench]"'
         return {"rows": [("numba", "skipped", "-", msg)], "raw": {"skipped": msg}}
-    res = child(quick)
+    raw = {
+        "isa_note": "default: avss_jax's XLA_FLAGS --xla_cpu_max_isa=SSE4_2 (avss_jax._runtime, the "
+        "setting of every avss command); native: AVSS_XLA_ISA=native, XLA compiles for this CPU; "
+        "Numba always compiles for this CPU",
+    }
     rows, targets = [], []
-    for name in ("pid", "fbl"):
-        one = res[f"one/{name}"]
-        t = one["time_s"]
-        nb, js, jl = (t[k]["median"] for k in ("numba", "jax_simulate", "jax_loop_metrics"))
-        rows.append(
-            (
-                f"numba/{name}",
-                "one trajectory (ms): jax simulate | loop_metrics | numba",
-                f"{js * 1e3:.2f} | {jl * 1e3:.2f} | {nb * 1e3:.2f}",
-                f"jax/numba x{js / nb:.1f} (simulate), x{jl / nb:.1f} (loop_metrics); "
-                f"|dJ| {one['dJ']:.1e}"
-                + (
-                    f"; chaos (x0 + 1e-15) {one['fbl_chaos_dJ']:.1e}; |dJ| a=0 "
-                    f"{one['dJ_road_a_0.0']:.1e}, a=0.05 {one['dJ_road_a_0.05']:.1e}"
-                    if name == "fbl"
-                    else ""
-                ),
+    for isa in ISAS:
+        res = child(quick, isa, full_paths=isa == "default")
+        raw[isa] = res
+        suffix = "" if isa == "default" else ".native_isa"
+        tag = f"jax {LABEL[isa]} [{res.get('xla_isa')}]"
+        for name in ("pid", "fbl"):
+            one = res[f"one/{name}"]
+            t = one["time_s"]
+            nb, js, jl = (t[k]["median"] for k in ("numba", "jax_simulate", "jax_loop_metrics"))
+            rows.append(
+                (
+                    f"numba/{name}",
+                    f"one trajectory (ms), {tag}: jax simulate | loop_metrics | numba",
+                    f"{js * 1e3:.2f} | {jl * 1e3:.2f} | {nb * 1e3:.2f}",
+                    f"jax/numba x{js / nb:.1f} (simulate), x{jl / nb:.1f} (loop_metrics); "
+                    f"|dJ| {one['dJ']:.1e}"
+                    + (
+                        f"; chaos (x0 + 1e-15) {one['fbl_chaos_dJ']:.1e}; |dJ| a=0 "
+                        f"{one['dJ_road_a_0.0']:.1e}, a=0.05 {one['dJ_road_a_0.05']:.1e}"
+                        if name == "fbl"
+                        else ""
+                    ),
+                )
             )
-        )
-        b = res[f"batch/{name}"]
-        tp = b["traj_per_s"]
-        ratio = tp["jax_batch_metrics"] / tp["numba_prange"]
-        rows.append(
-            (
-                f"numba/{name}",
-                f"batch {res['B']} traj/s on {res['devices']} dev: jax batch | vmap simulate | numba",
-                f"{tp['jax_batch_metrics']:.0f} | {tp['jax_vmap_simulate']:.0f} | {tp['numba_prange']:.0f}",
-                f"jax/numba x{ratio:.2f} (x{tp['jax_vmap_simulate'] / tp['numba_prange']:.2f} "
-                f"vmap simulate); |dJ| max {b['dJ_max']:.1e} ({b['n_dJ_over_1e-8']} over 1e-8)",
+            b = res[f"batch/{name}"]
+            tp = b["traj_per_s"]
+            ratio = tp["jax_batch_metrics"] / tp["numba_prange"]
+            vs = tp.get("jax_vmap_simulate")
+            vs_s = f"{vs:.0f}" if vs else "-"
+            rows.append(
+                (
+                    f"numba/{name}",
+                    f"batch {res['B']} traj/s on {res['devices']} dev, {tag}: "
+                    "jax batch | vmap simulate | numba",
+                    f"{tp['jax_batch_metrics']:.0f} | {vs_s} | {tp['numba_prange']:.0f}",
+                    f"jax/numba x{ratio:.2f}"
+                    + (f" (x{vs / tp['numba_prange']:.2f} vmap simulate)" if vs else "")
+                    + f"; |dJ| max {b['dJ_max']:.1e} ({b['n_dJ_over_1e-8']} over 1e-8)",
+                )
             )
-        )
-        targets.append(target(f"numba.{name}.batch4096_speedup_vs_numba_prange", ratio, 2.0))
-        targets.append(target(f"numba.{name}.one_trajectory_x_numba", js / nb, 3.0, False))
-        equal = [one["dJ"]] if name == "pid" else [one["dJ_road_a_0.0"], one["dJ_road_a_0.05"]]
-        if name == "pid":
-            equal.append(b["dJ_max"])
-        targets.append(target(f"numba.{name}.equal_J_max_abs_diff", max(equal), 1e-8, False))
-    return {"rows": rows, "targets": targets, "raw": res}
+            targets.append(target(f"numba.{name}.batch4096_speedup_vs_numba_prange{suffix}", ratio, 2.0))
+            targets.append(target(f"numba.{name}.one_trajectory_x_numba{suffix}", js / nb, 3.0, False))
+            equal = [one["dJ"]] if name == "pid" else [one["dJ_road_a_0.0"], one["dJ_road_a_0.05"]]
+            if name == "pid":
+                equal.append(b["dJ_max"])
+            targets.append(target(f"numba.{name}.equal_J_max_abs_diff{suffix}", max(equal), 1e-8, False))
+    return {"rows": rows, "targets": targets, "raw": raw}
 
 
 if __name__ == "__main__":
