@@ -11,7 +11,8 @@ the valid samples), so the loop stores nothing per sample:
 - `loop_metrics`: one scenario (vmappable);
 - `batch_metrics`: a batch with the state laid out component-major, `(6, B)`, each component
   contiguous over the batch; only the controller step (and a batched road) is `vmap`-ed inside
-  the loop body. The batch path of `benchmarks/`.
+  the loop body, and each step's failure check is resolved at the start of the next iteration
+  (software-pipelined, so the RK4 result is computed once). The batch path of `benchmarks/`.
 
 They return the subset of `compute_metrics` that is a sum or a maximum over samples
 (`J_KEYS`, or `FULL_KEYS` with `full=True`). The per-step metrics (rise time, overshoot,

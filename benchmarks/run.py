@@ -74,6 +74,12 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repeats and sizes (< ~8 min)")
     ap.add_argument("--only", nargs="*", help="module names to run (default: all)")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results.json"))
+    ap.add_argument(
+        "--merge",
+        action="store_true",
+        help="with --only: replace those workloads (and their targets) in the existing --out, "
+        "keep the others; each merged workload records its own date and load",
+    )
     args = ap.parse_args(argv)
     import avss_jax  # noqa: F401  (turns on float64)
 
@@ -84,6 +90,24 @@ def main(argv=None) -> int:
         "workloads": {},
         "targets": [],
     }
+    if args.merge and os.path.exists(args.out):
+        with open(args.out) as f:
+            old = json.load(f)
+        rerun = set(args.only or MODULES)
+        drop = {
+            t["name"] for n, w in old.get("workloads", {}).items() if n in rerun for t in w.get("targets", [])
+        }
+        kept = {n: w for n, w in old.get("workloads", {}).items() if n not in rerun}
+        targets = [t for t in old.get("targets", []) if t["name"] not in drop]
+        cmd = results["command"]
+        results = dict(old, workloads=kept, targets=targets)
+        results.setdefault("merged", []).append(
+            {
+                "command": cmd + " --merge --only " + " ".join(args.only or MODULES),
+                "date": datetime.datetime.now().isoformat(timespec="seconds"),
+                "load_avg_start": os.getloadavg(),
+            }
+        )
     rows = [("workload", "metric", "value", "note")]
     t_all = time.perf_counter()
     for name in args.only or MODULES:
@@ -119,10 +143,19 @@ def main(argv=None) -> int:
         rows += [tuple(r) for r in out.get("rows", [])] or [(name, "done", f"{wall:.0f} s", "")]
         results["targets"] += list(out.get("targets", []))
         out["wall_s"] = wall
+        if args.merge:
+            out["date"] = datetime.datetime.now().isoformat(timespec="seconds")
+            out["load_avg_end"] = os.getloadavg()
         results["workloads"][name] = out
+        order = {n: i for i, n in enumerate(MODULES)}  # the table's order, merged or not
+        results["workloads"] = dict(sorted(results["workloads"].items(), key=lambda kv: order.get(kv[0], 99)))
         _write(args.out, results)  # partial results survive an interrupted run
-    results["total_wall_s"] = time.perf_counter() - t_all
-    results["machine"]["load_avg_end"] = os.getloadavg()
+    if args.merge:
+        results["merged"][-1]["wall_s"] = time.perf_counter() - t_all
+        results["merged"][-1]["load_avg_end"] = os.getloadavg()
+    else:
+        results["total_wall_s"] = time.perf_counter() - t_all
+        results["machine"]["load_avg_end"] = os.getloadavg()
     print(_fmt_rows(rows))
     print()
     trows = [("target", "value", "goal", "met")] + [
