@@ -63,7 +63,13 @@ def test_overrides_and_bad_value(tmp_path):
     args = ["run", "configs/open_loop.toml", "--out", str(tmp_path / "run"), "--set", "sim.t_final=0.05"]
     r = _avss(tmp_path, args, AVSS_HOST_DEVICES="3", AVSS_JAX_CACHE="0")
     assert r.returncode == 0, r.stderr
-    assert "on 3 cpu device(s) (from AVSS_HOST_DEVICES); compilation cache off" in r.stdout
+    line = "on 3 cpu device(s) (from AVSS_HOST_DEVICES), instruction set SSE4_2; compilation cache off"
+    assert line in r.stdout
     assert not (tmp_path / "cache" / "avss_jax").exists()
     r = _avss(tmp_path, args, AVSS_HOST_DEVICES="zero")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "AVSS_HOST_DEVICES" in r.stderr, r.stderr
+    # the instruction-set cap (reproducible bits, avss_jax/_runtime.py): lifted, and a bad value
+    r = _avss(tmp_path, args, AVSS_XLA_ISA="native", AVSS_JAX_CACHE="0")
+    assert r.returncode == 0 and "instruction set native (AVSS_XLA_ISA)" in r.stdout, r.stderr
+    r = _avss(tmp_path, args, AVSS_XLA_ISA="avx1024")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "AVSS_XLA_ISA" in r.stderr, r.stderr

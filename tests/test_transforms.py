@@ -61,7 +61,8 @@ def test_vmap_matches_loop_and_jit_matches_eager():
     assert np.all(np.asarray(b.counters["n_saturated"]) == 0)  # the well-conditioned regime
     # jit against eager (op by op), on a short horizon through a bump and a step
     short = av.Simulator(t_final=0.04)
-    args = (av.PlantParams(), av.Bump(t_start=0.01, V=300.0), PID(), av.StepSequence(times=(0.02,)), short)
+    ref = av.StepSequence(times=(0.02,), levels=(0.02,))
+    args = (av.PlantParams(), av.Bump(t_start=0.01, V=300.0), PID(), ref, short)
     with jax.disable_jit():
         eager = av.simulate(*args)
     assert tree_close_scaled(eager, av.simulate_jit(*args), rtol=1e-12)
