@@ -17,13 +17,13 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .controllers import AbstractController, Measurement
 from .params import ParameterError, PlantParams, _f, check_positive
 from .plant import travel, vector_field
 from .reference import StepSequence
+from .rk4 import RK4
 from .roads import AbstractRoad
 
 
@@ -38,22 +38,6 @@ class Status(enum.IntEnum):
 
 
 STATUS_NAMES = {s.value: s.name.lower() for s in Status}
-
-
-class RK4(diffrax.AbstractERK):
-    """The classic 4th-order Runge-Kutta method as a diffrax explicit RK tableau (fixed step
-    only: it has no error estimate). diffrax ships none."""
-
-    tableau = diffrax.ButcherTableau(
-        c=np.array([0.5, 0.5, 1.0]),
-        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
-        b_error=np.zeros(4),
-        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
-    )
-    interpolation_cls = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
-
-    def order(self, terms):
-        return 4
 
 
 SOLVERS = {
