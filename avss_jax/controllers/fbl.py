@@ -66,6 +66,40 @@ def relative_degree(x: Float[Array, " 6"], model: PlantParams, tol: float = 1e-1
     return 0
 
 
+def linearising_input(L, Lf4h, g, rd, coeffs, g0, g_floor, u_max, saturate: bool, soft: bool = False):
+    """The FBL law, eq (38) with the tracking law (41), and the guards of MODEL-NOTES 5, shared
+    by every FBL kind: `u = (nu - Lf^4 h) / (Lg Lf^3 h)`, `nu = r^(4) - sum_i a_i e^(i)`.
+
+    **Arguments:** `L` = `[h, Lf h, Lf^2 h, Lf^3 h]` (computed or measured), `Lf4h`, `g` =
+    `Lg Lf^3 h`, `rd` = the prefiltered reference and its 4 derivatives, `coeffs` = `[a3, a2,
+    a1, a0]` (eq (37)), `g0` = `g` at the origin (the floor's scale), and the guard settings of
+    `FBL` (`soft`: the smooth guards for tuning).
+
+    **Returns:** `(u, floored, saturated)`, the last two booleans for the counters.
+    """
+    a = coeffs
+    e = L - rd[:4]
+    nu = rd[4] - a[0] * e[3] - a[1] * e[2] - a[2] * e[1] - a[3] * e[0]
+    floor = g_floor * jnp.abs(g0)
+    floored = jnp.abs(g) < floor
+    sign = jnp.where(g >= 0, 1.0, -1.0)
+    if soft:
+        g_used = sign * jnp.sqrt(g * g + floor * floor)
+    else:
+        g_used = jnp.where(floored, sign * floor, g)
+    safe = jnp.where(g_used == 0, 1.0, g_used)
+    u_raw = jnp.where(g_used == 0, jnp.nan, (nu - Lf4h) / safe)
+    if saturate and soft:
+        sat = jnp.abs(u_raw) > u_max
+        u = u_max * jnp.tanh(u_raw / u_max)
+    elif saturate:
+        sat = jnp.abs(u_raw) > u_max
+        u = jnp.clip(u_raw, -u_max, u_max)
+    else:
+        sat, u = jnp.array(False), u_raw
+    return u, floored, sat
+
+
 class FBL(AbstractController):
     """Exact input-output feedback linearisation, eq (38) with the tracking law (41).
 
@@ -127,26 +161,9 @@ class FBL(AbstractController):
         z_next = state["Ad"] @ state["z"] + state["Bd"] * reference
         w = measurement.w if self.feedforward_w else 0.0
         L, g = lie_derivatives(measurement.x, self.model, w)
-        a = self.coeffs
-        e = L[:4] - rd[:4]
-        nu = rd[4] - a[0] * e[3] - a[1] * e[2] - a[2] * e[1] - a[3] * e[0]
-        floor = self.g_floor * jnp.abs(state["g0"])
-        floored = jnp.abs(g) < floor
-        sign = jnp.where(g >= 0, 1.0, -1.0)
-        if self.soft:
-            g_used = sign * jnp.sqrt(g * g + floor * floor)
-        else:
-            g_used = jnp.where(floored, sign * floor, g)
-        safe = jnp.where(g_used == 0, 1.0, g_used)
-        u_raw = jnp.where(g_used == 0, jnp.nan, (nu - L[4]) / safe)
-        if self.saturate and self.soft:
-            sat = jnp.abs(u_raw) > self.u_max
-            u = self.u_max * jnp.tanh(u_raw / self.u_max)
-        elif self.saturate:
-            sat = jnp.abs(u_raw) > self.u_max
-            u = jnp.clip(u_raw, -self.u_max, self.u_max)
-        else:
-            sat, u = jnp.array(False), u_raw
+        u, floored, sat = linearising_input(
+            L[:4], L[4], g, rd, self.coeffs, state["g0"], self.g_floor, self.u_max, self.saturate, self.soft
+        )
         new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
         return u, new
 

@@ -26,7 +26,7 @@ from ..params import PlantParams, _f, check_nonnegative, check_positive
 from ..plant import drift, input_vector, travel
 from ..reference import Prefilter, char_poly
 from ._base import AbstractController, BuildContext
-from .fbl import AbstractFBLConfig
+from .fbl import AbstractFBLConfig, linearising_input
 
 
 def sky_output(x: Float[Array, " 6"], model: PlantParams, sky) -> Float[Array, ""]:
@@ -83,21 +83,9 @@ class SkyFBL(AbstractController):
         w = measurement.w if self.feedforward_w else 0.0
         L, g = sky_lie_derivatives(measurement.x, self.model, self.sky, w)
         a = char_poly(self.poles_re + 1j * self.poles_im)
-        e = L[:4] - rd[:4]
-        nu = rd[4] - a[0] * e[3] - a[1] * e[2] - a[2] * e[1] - a[3] * e[0]
-        floor = self.g_floor * jnp.abs(state["g0"])
-        floored = jnp.abs(g) < floor
-        sign = jnp.where(g >= 0, 1.0, -1.0)
-        g_used = sign * jnp.sqrt(g * g + floor * floor) if self.soft else jnp.where(floored, sign * floor, g)
-        safe = jnp.where(g_used == 0, 1.0, g_used)
-        u_raw = jnp.where(g_used == 0, jnp.nan, (nu - L[4]) / safe)
-        sat = jnp.abs(u_raw) > self.u_max
-        if self.saturate and self.soft:
-            u = self.u_max * jnp.tanh(u_raw / self.u_max)
-        elif self.saturate:
-            u = jnp.clip(u_raw, -self.u_max, self.u_max)
-        else:
-            sat, u = jnp.array(False), u_raw
+        u, floored, sat = linearising_input(
+            L[:4], L[4], g, rd, a, state["g0"], self.g_floor, self.u_max, self.saturate, self.soft
+        )
         new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
         return u, new
 

@@ -27,7 +27,7 @@ from ..params import ParameterError, PlantParams, _f, check_nonnegative, check_p
 from ..reference import Prefilter, char_poly
 from ..schema import ConfigPath, Poles
 from ._base import AbstractController, AbstractControllerConfig, BuildContext
-from .fbl import lie_derivatives
+from .fbl import lie_derivatives, linearising_input
 from .nnfbl import required_file
 
 
@@ -69,19 +69,9 @@ class NNFBLContinuous(AbstractController):
         F = self.nets.lf4h(x)
         g = self.nets.lglf3h(x)
         a = char_poly(self.poles_re + 1j * self.poles_im)
-        e = L[:4] - rd[:4]
-        nu = rd[4] - a[0] * e[3] - a[1] * e[2] - a[2] * e[1] - a[3] * e[0]
-        floor = self.g_floor * jnp.abs(state["g0"])
-        floored = jnp.abs(g) < floor
-        sign = jnp.where(g >= 0, 1.0, -1.0)
-        g_used = jnp.where(floored, sign * floor, g)
-        safe = jnp.where(g_used == 0, 1.0, g_used)
-        u_raw = jnp.where(g_used == 0, jnp.nan, (nu - F) / safe)
-        if self.saturate:
-            sat = jnp.abs(u_raw) > self.u_max
-            u = jnp.clip(u_raw, -self.u_max, self.u_max)
-        else:
-            sat, u = jnp.array(False), u_raw
+        u, floored, sat = linearising_input(
+            L[:4], F, g, rd, a, state["g0"], self.g_floor, self.u_max, self.saturate
+        )
         new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
         return u, new
 
