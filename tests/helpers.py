@@ -10,6 +10,20 @@ from scipy.integrate import solve_ivp
 ORACLE_TRAVEL_ATOL = 1e-6  # m, max travel error against SciPy (issue 2)
 FD_RTOL = 1e-4  # gradients vs central finite differences
 VMAP_RTOL = 1e-12  # vmap vs loop, jit vs eager (same float64 arithmetic)
+FD_GRAD_RTOL = 1e-3  # the tuning objective's gradients vs central differences (issue 6)
+
+# A short bump scenario for the tuner's tests (0.6 s, one 2 cm step at 0.1 s, the bump at 0.3 s):
+# append [[controllers]] tables.
+SHORT_BUMP = """
+[road]
+kind = "bump"
+t_start = 0.3
+[reference]
+times = [0.1]
+levels = [0.02]
+[sim]
+t_final = 0.6
+"""
 
 
 def tree_allclose(a, b, rtol=VMAP_RTOL, atol=0.0):

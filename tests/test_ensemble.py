@@ -10,6 +10,7 @@ import tomllib
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import SHORT_BUMP
 
 from avss_jax import cli
 from avss_jax.config import build, resolve
@@ -19,15 +20,7 @@ from avss_jax.params import PlantParams
 from avss_jax.roads import Bump
 from avss_jax.tune import _score, jitter, make_optimizer, make_scenarios
 
-SHORT = """
-[road]
-kind = "bump"
-t_start = 0.3
-[reference]
-times = [0.1]
-levels = [0.02]
-[sim]
-t_final = 0.6
+SHORT = SHORT_BUMP + """
 [[controllers]]
 name = "fbl"
 kind = "fbl"

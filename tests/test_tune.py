@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FD_GRAD_RTOL, SHORT_BUMP
 
 from avss_jax import cli
 from avss_jax.config import build, resolve
@@ -28,8 +29,6 @@ from avss_jax.tune import (
     value_and_grad,
     with_poles,
 )
-
-FD_GRAD_RTOL = 1e-3  # the issue's tolerance for objective gradients vs central differences
 
 STRUCTURES = [("pair", "pair"), ("real", "real", "real", "real"), ("real", "pair", "real")]
 
@@ -142,15 +141,7 @@ def _write(tmp_path, text):
     return path
 
 
-SHORT = """
-[road]
-kind = "bump"
-t_start = 0.3
-[reference]
-times = [0.1]
-levels = [0.02]
-[sim]
-t_final = 0.6
+SHORT = SHORT_BUMP + """
 [[controllers]]
 name = "fbl"
 kind = "fbl"

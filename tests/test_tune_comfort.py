@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FD_GRAD_RTOL, SHORT_BUMP
 
 from avss_jax import cli
 from avss_jax.comfort import weighted_rms
@@ -23,17 +24,7 @@ from avss_jax.poles import PoleParam
 from avss_jax.simulate import simulate
 from avss_jax.tune import Problem, TuneSettings, make_scenarios, objective, value_and_grad
 
-FD_GRAD_RTOL = 1e-3  # as tests/test_tune.py
-
-SHORT = """
-[road]
-kind = "bump"
-t_start = 0.3
-[reference]
-times = [0.1]
-levels = [0.02]
-[sim]
-t_final = 0.6
+SHORT = SHORT_BUMP + """
 [[controllers]]
 name = "passive"
 kind = "passive"
