@@ -295,6 +295,11 @@ def batch_metrics(
         u, cstate_next = vstep(controller, cstate, alive, t, y, x, jnp.broadcast_to(w, (B,)), r)
         u_ok = jnp.isfinite(u)
         u_applied = jnp.where(alive & u_ok, u, 0.0)
+        # Through a `cond` (`k >= 0`, always true): XLA cannot fuse across it, so the input is
+        # computed once. Otherwise XLA fuses the controller's arithmetic (for the FBL, ~140 ops
+        # of its Lie-derivative jvps) into each of the four RK4 stages' kernels (profiled;
+        # `optimization_barrier` does not stop it): FBL batch 1024 +25 % traj/s, J bit-identical.
+        u_applied = jax.lax.cond(k >= 0, lambda a: a, lambda a: a * 0.0, u_applied)
         x_next = rk4(t, x, u_applied)
         err = ((y - r) / settings.y_max) ** 2 + (u_applied / settings.u_max) ** 2
         pend = {"alive": alive, "u_ok": u_ok, "k": jnp.broadcast_to(k, (B,)), "J": err}
