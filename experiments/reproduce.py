@@ -887,7 +887,20 @@ def section_perf(out: str, results: dict, path: str = BENCH_RESULTS) -> str:
         f"{len(m.get('jax_devices', []))} JAX device(s) in the parent process, Python {m.get('python')}, "
         f"jax {v.get('jax')}{load}" + (f"; {wall / 60:.0f} min in all." if wall else ".")
     )
-    lines = [head, "", "| workload | metric | value | note |", "|---|---|---|---|"]
+    lines = [head]
+    merged = r.get("merged", [])
+    if merged:
+        items = []
+        for mg in merged:
+            la = mg.get("load_avg_start"), mg.get("load_avg_end")
+            load = f", load {la[0][0]:.1f} → {la[1][0]:.1f}" if la[0] and la[1] else ""
+            items.append(f"`{mg.get('command')}` on {mg.get('date')}{load}")
+        lines += [
+            "",
+            "Workloads replaced since by later runs merged into the file (the workloads named by their "
+            "`--only`; the machine is not recorded per merge): " + "; ".join(items) + ".",
+        ]
+    lines += ["", "| workload | metric | value | note |", "|---|---|---|---|"]
     for name, w in r.get("workloads", {}).items():
         if "rows" in w:
             lines += [
