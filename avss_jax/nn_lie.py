@@ -288,13 +288,14 @@ def closed_loop_states(scenario, V: ArrayLike, a: ArrayLike, poles, prefilter_po
     **Returns:** `(len(V), 2 n_steps, 6)`: per bump, the FBL's then the PID's samples (only the
     samples before a failure).
     """
-    from .controllers.fbl import FBL, poles_to_arrays
+    from .controllers.fbl import FBL
     from .controllers.pid import PID
+    from .poles import to_arrays
     from .reference import Prefilter
     from .roads import Bump
     from .simulate import simulate
 
-    re, im = poles_to_arrays(poles)
+    re, im = to_arrays(poles)
     u_max = float(scenario.plant.u_max)
     fbl = FBL(
         model=scenario.model, poles_re=re, poles_im=im, prefilter=Prefilter(prefilter_pole), u_max=u_max

@@ -39,7 +39,7 @@ def _retraces() -> dict:
     import jax
 
     import avss_jax as av
-    from avss_jax.controllers.fbl import poles_to_arrays
+    from avss_jax.poles import to_arrays
 
     from .bench_trajectory import scenario
 
@@ -60,7 +60,7 @@ def _retraces() -> dict:
             if name == "pid":
                 cc = dataclasses.replace(c, Kp=2.0 + i, Td=3e-3 + 1e-4 * i)
             else:
-                re, im = poles_to_arrays([-20.0 - i, -25.0, -30.0, -35.0 - i])
+                re, im = to_arrays([-20.0 - i, -25.0, -30.0, -35.0 - i])
                 cc = dataclasses.replace(c, poles_re=re, poles_im=im, model=p.smoothed())
             jax.block_until_ready(fj(p, r, cc))
         out[name] = len(traces) - 1

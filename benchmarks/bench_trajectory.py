@@ -31,8 +31,9 @@ from jaxtyping import Array, Float
 
 import avss_jax as av
 from avss_jax.controllers import AbstractController
-from avss_jax.controllers.fbl import FBL, lie_derivatives, poles_to_arrays
+from avss_jax.controllers.fbl import FBL, lie_derivatives
 from avss_jax.controllers.pid import PID
+from avss_jax.poles import to_arrays
 
 from . import target, timed
 
@@ -44,7 +45,7 @@ FBL_POLES = [-30.0, -30.0, -35.0, -35.0]
 def scenario():
     """The Table 1 plant, the eq (5) bump, the default step reference, 5 s at Ts = 1 ms."""
     plant = av.PlantParams()
-    ctrls = {"pid": PID(), "fbl": FBL(plant.smoothed(), *poles_to_arrays(FBL_POLES))}
+    ctrls = {"pid": PID(), "fbl": FBL(plant.smoothed(), *to_arrays(FBL_POLES))}
     return plant, av.Bump(), av.StepSequence(), av.Simulator(), ctrls
 
 

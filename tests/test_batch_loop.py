@@ -9,7 +9,7 @@ import pytest
 
 import avss_jax as av
 from avss_jax.batch_loop import FULL_KEYS, batch_axes, batch_metrics, loop_metrics
-from avss_jax.controllers.fbl import poles_to_arrays
+from avss_jax.poles import to_arrays
 
 SIM = av.Simulator(t_final=2.0)  # the bump (1.25-1.5 s) and the first step (0.5 s) inside
 REF = av.StepSequence()
@@ -26,7 +26,7 @@ def _ctrl(kind, plant=PLANT):
         return av.OpenLoop()
     if kind == "pid":
         return av.PID()
-    return av.FBL(plant.smoothed(), *poles_to_arrays([-30.0, -30.0, -35.0, -35.0]))
+    return av.FBL(plant.smoothed(), *to_arrays([-30.0, -30.0, -35.0, -35.0]))
 
 
 def _reference(plant, road, c):

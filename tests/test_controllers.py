@@ -9,10 +9,11 @@ import scipy.signal as sig
 
 import avss_jax as av
 from avss_jax.controllers import Measurement
-from avss_jax.controllers.fbl import FBL, lie_derivatives, poles_to_arrays, relative_degree
+from avss_jax.controllers.fbl import FBL, lie_derivatives, relative_degree
 from avss_jax.controllers.pid import PID
 from avss_jax.metrics import MetricSettings, compute_metrics, performance_index, step_metrics
 from avss_jax.plant import travel, vector_field
+from avss_jax.poles import to_arrays
 from avss_jax.reference import Prefilter, char_poly
 
 
@@ -120,7 +121,7 @@ def test_fbl_has_exactly_the_designed_error_dynamics():
 
     p = av.PlantParams(u_max=1.0, x6_max=1.0).smoothed()  # no valve limit in play
     poles = [-20.0, -25.0, -30.0, -35.0]
-    ctrl = FBL(p, *poles_to_arrays(poles), saturate=False, g_floor=0.0)
+    ctrl = FBL(p, *to_arrays(poles), saturate=False, g_floor=0.0)
     ref = av.StepSequence(times=(0.0,), levels=(0.0,))
     x0 = jnp.array([-0.002, 0.0, 0.0, 0.0, 0.0, 0.0])  # y(0) = 2 mm
     A = np.zeros((4, 4))
@@ -140,7 +141,7 @@ def test_fbl_has_exactly_the_designed_error_dynamics():
 def test_guards_act_are_counted_and_unguarded_singularity_is_flagged():
     p = av.PlantParams()
     model = p.smoothed()
-    poles = poles_to_arrays([-60.0, -60.0, -69.0, -69.0])
+    poles = to_arrays([-60.0, -60.0, -69.0, -69.0])
     ref = av.StepSequence()
     guarded = av.simulate_jit(p, av.Bump(), FBL(model, *poles), ref)
     assert int(guarded.status) == 0

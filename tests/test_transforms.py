@@ -10,8 +10,9 @@ import pytest
 from helpers import FD_RTOL, tree_close_scaled
 
 import avss_jax as av
-from avss_jax.controllers.fbl import FBL, poles_to_arrays
+from avss_jax.controllers.fbl import FBL
 from avss_jax.controllers.pid import PID
+from avss_jax.poles import to_arrays
 
 SIM = av.Simulator()
 REF = av.StepSequence()
@@ -29,7 +30,7 @@ def _run(V, a, ms):
 def _run_fbl(pole, g_floor, ms):
     """FBL on the small-step reference, flat road: stays out of saturation."""
     p = av.PlantParams(ms=ms)
-    poles = poles_to_arrays([-30.0, -30.0, -35.0, -35.0])[0] * pole / 30.0
+    poles = to_arrays([-30.0, -30.0, -35.0, -35.0])[0] * pole / 30.0
     ctrl = FBL(p.smoothed(), poles, jnp.zeros(4), g_floor=g_floor)
     return av.simulate(p, av.Flat(), ctrl, SMALL_REF, SIM)
 

@@ -13,7 +13,6 @@ from jaxtyping import Array, Float
 from .. import poles as _poles
 from ..params import ParameterError, PlantParams, _f, check_nonnegative, check_positive
 from ..plant import drift, input_vector, travel
-from ..poles import to_arrays as poles_to_arrays  # noqa: F401  (the one parser, avss_jax.poles)
 from ..reference import Prefilter, char_poly
 from ..schema import Poles
 from ._base import AbstractController, AbstractControllerConfig, BuildContext
