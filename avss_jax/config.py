@@ -106,14 +106,6 @@ def key_class(cfg: dict, key: str):
     return SECTIONS[sec], name
 
 
-def key_kind(cfg: dict, key: str):
-    """The config type of `key` (`avss_jax.schema.Key.kind`) in the resolved `cfg`, or `None`
-    if the class has no such key."""
-    cls, name = key_class(cfg, key)
-    k = keys_of(cls).get(name)
-    return None if k is None else k.kind
-
-
 # Where each argument of `avss_jax.experiment.evaluate` sits, for `sweep_targets`.
 EVAL_ARGS = ("plant", "road", "controller", "reference", "sim", "metrics")
 # `PlantParams.smoothed()` sets these on the design model: `plant.eps_*` do not reach it.
@@ -256,11 +248,10 @@ class Scenario:
 
 def _make(cls, table: dict, where: str, context: dict | None = None):
     """The instance of `cls` from a resolved table, keys of its `CONTEXT_KEYS` left unset taking
-    the context's value (a controller config class keeps them unset: its `build` reads
-    `BuildContext`)."""
+    the context's value."""
     values = {k: v for k, v in table.items() if k not in ("kind", "name")}
     for k in getattr(cls, "CONTEXT_KEYS", ()):
-        if values.get(k) is None and not issubclass(cls, AbstractControllerConfig):
+        if values.get(k) is None:
             values[k] = (context or {})[k]
     return construct(cls, where, **values)
 

@@ -58,7 +58,8 @@ def test_a_new_module_field_is_a_config_key(plus, tmp_path):
         cli.read_config(path, ["plant.k_stop='stiff'"])
     with pytest.raises(config.ConfigError, match=r"^plant\.k_stpo: unknown key"):
         cli.read_config(path, ["plant.k_stpo=1"])
-    assert config.key_kind(cfg, "plant.k_stop") is float
+    cls, name = config.key_class(cfg, "plant.k_stop")
+    assert cls is PlantPlus and schema.keys_of(cls)[name].kind is float
 
 
 def test_a_new_module_field_is_sweepable(plus, tmp_path):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import Any
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -97,10 +97,8 @@ class AbstractControllerConfig(eqx.Module):
     """The `[[controllers]]` keys of a controller kind whose keys are not the controller's own
     fields: its fields are the keys (`avss_jax.schema`), `__check_init__` validates them and
     `build` makes the controller. (A controller whose fields *are* its keys, such as `PID`, is
-    its own config class.) Keys named in `CONTEXT_KEYS` default to the `BuildContext`'s value.
+    its own config class.) A key left `None` (`u_max`) takes the `BuildContext`'s value in `build`.
     """
-
-    CONTEXT_KEYS: ClassVar[tuple[str, ...]] = ("u_max",)
 
     @abc.abstractmethod
     def build(self, ctx: BuildContext) -> AbstractController:
