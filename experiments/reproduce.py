@@ -507,45 +507,37 @@ def replay_error(cfg: dict, t, x, u) -> float:
     return err
 
 
-def section_accuracy(out: str, results: dict) -> str:
+def _replay_at(config: str, n_sub: int, name: str | None = None) -> float:
+    """`replay_error` of one controller of `configs/CONFIG` (its first if `name` is None) at
+    `sim.n_sub` = `n_sub`."""
     from avss_jax.config import build
+    from avss_jax.experiment import evaluate_jit
 
+    cfg = cli.read_config(os.path.join(CONFIGS, config), [f"sim.n_sub={n_sub}"])
+    if name is not None:
+        cfg["controllers"] = [c for c in cfg["controllers"] if c["name"] == name]
+    scen = build(cfg)
+    ctrl = next(iter(scen.controllers.values()))
+    sol, _ = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+    return replay_error(cfg, np.asarray(sol.t), np.asarray(sol.x), np.asarray(sol.u))
+
+
+def section_accuracy(out: str, results: dict) -> str:
     lines = [
         "| controller | n_sub = 1 | n_sub = 2 |",
         "|---|---|---|",
     ]
     acc = {}
     for name in ("pid", "fbl_fast"):
-        cells = []
-        for n_sub in (1, 2):
-            cfg = cli.read_config(os.path.join(CONFIGS, "paper.toml"), [f"sim.n_sub={n_sub}"])
-            cfg["controllers"] = [c for c in cfg["controllers"] if c["name"] == name]
-            scen = build(cfg)
-            from avss_jax.experiment import evaluate_jit
-
-            sol, _ = evaluate_jit(
-                scen.plant, scen.road, scen.controllers[name], scen.reference, scen.sim, scen.metrics
-            )
-            e = replay_error(cfg, np.asarray(sol.t), np.asarray(sol.x), np.asarray(sol.u))
-            acc[f"{name}.n_sub{n_sub}"] = e
-            cells.append(f"{e:.2e} m")
-        lines.append(f"| {name} | {' | '.join(cells)} |")
+        errs = [_replay_at("paper.toml", n_sub, name) for n_sub in (1, 2)]
+        acc.update({f"{name}.n_sub{n}": e for n, e in zip((1, 2), errs)})
+        lines.append(f"| {name} | {' | '.join(f'{e:.2e} m' for e in errs)} |")
     results["accuracy"] = acc
-    from avss_jax.experiment import evaluate_jit
-
-    cells, open_acc = [], {}
-    for n_sub in (1, 2):  # the passive plant (u = 0, valve closed) under the bump: configs/open_loop.toml
-        cfg = cli.read_config(os.path.join(CONFIGS, "open_loop.toml"), [f"sim.n_sub={n_sub}"])
-        scen = build(cfg)
-        name = next(iter(scen.controllers))
-        sol, _ = evaluate_jit(
-            scen.plant, scen.road, scen.controllers[name], scen.reference, scen.sim, scen.metrics
-        )
-        e = replay_error(cfg, np.asarray(sol.t), np.asarray(sol.x), np.asarray(sol.u))
-        open_acc[f"n_sub{n_sub}"] = e
-        cells.append(f"{e:.2e} m")
-    lines.append(f"| open loop (`configs/open_loop.toml`, u = 0) | {' | '.join(cells)} |")
-    results["accuracy_open_loop"] = open_acc
+    # the passive plant (u = 0, valve closed) under the bump: configs/open_loop.toml
+    errs = [_replay_at("open_loop.toml", n_sub) for n_sub in (1, 2)]
+    cells = " | ".join(f"{e:.2e} m" for e in errs)
+    lines.append(f"| open loop (`configs/open_loop.toml`, u = 0) | {cells} |")
+    results["accuracy_open_loop"] = {f"n_sub{n}": e for n, e in zip((1, 2), errs)}
     return "\n".join(lines)
 
 
