@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import enum
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -23,7 +22,6 @@ from .controllers import AbstractController, Measurement
 from .params import ParameterError, PlantParams, _f, check_positive
 from .plant import travel, vector_field
 from .reference import StepSequence
-from .rk4 import RK4
 from .roads import AbstractRoad
 
 
@@ -40,17 +38,19 @@ class Status(enum.IntEnum):
 STATUS_NAMES = {s.value: s.name.lower() for s in Status}
 
 
+# Solver name -> its diffrax class, by name: diffrax (~0.3 s to import) is imported on first use,
+# by the adaptive path and the fixed-step solvers other than the inlined default `rk4`.
 SOLVERS = {
-    "euler": diffrax.Euler,
-    "heun": diffrax.Heun,
-    "midpoint": diffrax.Midpoint,
-    "ralston": diffrax.Ralston,
-    "rk4": RK4,  # inlined in `_advance` (same arithmetic)
-    "rk4_diffrax": RK4,  # the same tableau through diffrax's solver.step, for checking
-    "tsit5": diffrax.Tsit5,
-    "dopri5": diffrax.Dopri5,
-    "dopri8": diffrax.Dopri8,
-    "kvaerno5": diffrax.Kvaerno5,
+    "euler": "Euler",
+    "heun": "Heun",
+    "midpoint": "Midpoint",
+    "ralston": "Ralston",
+    "rk4": "RK4",  # inlined in `_advance` (same arithmetic)
+    "rk4_diffrax": "RK4",  # the same tableau through diffrax's solver.step, for checking
+    "tsit5": "Tsit5",
+    "dopri5": "Dopri5",
+    "dopri8": "Dopri8",
+    "kvaerno5": "Kvaerno5",
 }
 ADAPTIVE_ONLY = ("kvaerno5",)
 
@@ -146,12 +146,24 @@ class Solution(eqx.Module):
     counters: dict
 
 
+def _term_and_solver(sim: Simulator):
+    """The diffrax term of the plant and an instance of `sim.solver`'s class (imports diffrax)."""
+    import diffrax
+
+    if SOLVERS[sim.solver] == "RK4":
+        from .rk4 import RK4 as cls
+    else:
+        cls = getattr(diffrax, SOLVERS[sim.solver])
+    return diffrax.ODETerm(vector_field), cls()
+
+
 def _advance(sim: Simulator, x, t0, args):
     """Integrate the plant over one sample `[t0, t0 + Ts]` with the input held. Returns (x1, ok)."""
-    term = diffrax.ODETerm(vector_field)
-    solver = SOLVERS[sim.solver]()
     t1 = t0 + sim.Ts
     if sim.adaptive:
+        import diffrax
+
+        term, solver = _term_and_solver(sim)
         controller = diffrax.PIDController(rtol=sim.rtol, atol=sim.atol)
         sol = diffrax.diffeqsolve(
             term,
@@ -194,6 +206,7 @@ def _advance(sim: Simulator, x, t0, args):
         if sim.n_sub == 1:
             return rk4(0, x), jnp.array(True)
         return jax.lax.fori_loop(0, sim.n_sub, rk4, x), jnp.array(True)
+    term, solver = _term_and_solver(sim)
     state = solver.init(term, t0, t0 + h, x, args)
 
     def body(i, carry):

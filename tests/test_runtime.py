@@ -73,3 +73,30 @@ def test_overrides_and_bad_value(tmp_path):
     assert r.returncode == 0 and "instruction set native (AVSS_XLA_ISA)" in r.stdout, r.stderr
     r = _avss(tmp_path, args, AVSS_XLA_ISA="avx1024")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "AVSS_XLA_ISA" in r.stderr, r.stderr
+
+
+def test_diffrax_is_imported_only_when_a_run_needs_it():
+    """`import avss_jax` and a default (inlined RK4) run leave diffrax unimported (~0.3 s of every
+    command's start); an adaptive run and a diffrax fixed-step solver import it and run."""
+    code = """
+import sys
+import avss_jax as av
+import avss_jax.cli, avss_jax.config
+assert "diffrax" not in sys.modules, "imported by import avss_jax"
+p, ref = av.PlantParams(), av.StepSequence()
+fixed = av.simulate_jit(p, av.Bump(), av.OpenLoop(), ref, av.Simulator(t_final=0.2))
+assert "diffrax" not in sys.modules, "imported by the default rk4 run"
+sim = av.Simulator(t_final=0.2, adaptive=True, solver="dopri5")
+adapt = av.simulate_jit(p, av.Bump(), av.OpenLoop(), ref, sim)
+assert "diffrax" in sys.modules and int(adapt.status) == 0
+heun = av.simulate_jit(p, av.Bump(), av.OpenLoop(), ref, av.Simulator(t_final=0.2, solver="heun"))
+assert int(heun.status) == 0
+print(float(abs(fixed.y - adapt.y).max()), float(abs(fixed.y - heun.y).max()))
+"""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_FLAGS", "AVSS_", "JAX_"))}
+    r = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
+    )
+    assert r.returncode == 0, r.stderr
+    e_adapt, e_heun = map(float, r.stdout.split())
+    assert e_adapt < 1e-6 and e_heun < 1e-4, (e_adapt, e_heun)
