@@ -32,6 +32,8 @@ __all__ = [
     "smooth_abs",
     "signed_sqrt",
     "smooth_sign",
+    "smooth_terms_derivatives",
+    "smooth_sign_derivative",
     "spool_command",
     "vector_field",
     "drift",
@@ -62,6 +64,34 @@ def smooth_sign(v: Array, eps: Array) -> Array:
     """`sgn(v)` for eps = 0, else `tanh(v / eps)`."""
     safe = jnp.where(eps > 0, eps, 1.0)
     return jnp.where(eps > 0, jnp.tanh(v / safe), jnp.sign(v))
+
+
+def smooth_terms_derivatives(v: Array, eps: Array):
+    """The first two derivatives in `v` of `smooth_abs(v, eps)` and `signed_sqrt(v, eps)`, in
+    closed form: with `s = v^2 + eps^2`, `(v / s^(1/2), eps^2 / s^(3/2))` and `(s^(-5/4) (v^2/2 +
+    eps^2), v s^(-9/4) (-v^2/4 - 3 eps^2/2))`; 0 where `s = 0`, as the `jvp` of their double
+    `where`. For eps = 0 they are the derivatives of `|v|` and `sgn(v) sqrt|v|` away from 0.
+
+    **Returns:** `(abs_1, abs_2, sqrt_1, sqrt_2)`.
+    """
+    s = v * v + eps * eps
+    pos = s > 0
+    safe = jnp.where(pos, s, 1.0)
+    r = jnp.sqrt(safe)
+    q = 1.0 / jnp.sqrt(r)  # s^(-1/4)
+    e2 = eps * eps
+    abs_1 = jnp.where(pos, v / r, 0.0)
+    abs_2 = jnp.where(pos, e2 / (safe * r), 0.0)
+    sqrt_1 = jnp.where(pos, q / safe * (0.5 * v * v + e2), 0.0)
+    sqrt_2 = jnp.where(pos, v * q / (safe * safe) * (-0.25 * v * v - 1.5 * e2), 0.0)
+    return abs_1, abs_2, sqrt_1, sqrt_2
+
+
+def smooth_sign_derivative(v: Array, eps: Array) -> Array:
+    """`d smooth_sign(v, eps) / dv`: `(1 - tanh^2(v / eps)) / eps`, 0 for eps = 0 (as its `jvp`)."""
+    safe = jnp.where(eps > 0, eps, 1.0)
+    th = jnp.tanh(v / safe)
+    return jnp.where(eps > 0, (1.0 - th * th) / safe, 0.0)
 
 
 def spool_command(u: ArrayLike, p: PlantParams) -> Array:

@@ -108,6 +108,62 @@ def test_lie_derivatives_match_finite_differences_and_relative_degree():
     assert relative_degree(x, model) == 4
 
 
+def _nested_jvp_lie(x, model, out, w=0.0):
+    """The oracle: `[Lf^k out]` (k <= 4) and `Lg Lf^3 out` by nested `jax.jvp` of the drift
+    (eqs (20)-(23) as written), for the closed forms of `lie_derivatives` and
+    `sky_lie_derivatives`."""
+    from avss_jax.plant import drift, input_vector
+
+    bump = jnp.zeros(6).at[3].set(model.kt * w / model.mu)
+
+    def lie(k):
+        if k == 0:
+            return out
+        prev = lie(k - 1)
+        return lambda z: jax.jvp(prev, (z,), (drift(z, model) + bump,))[1]
+
+    L = jnp.stack([lie(k)(x) for k in range(5)])
+    return L, jax.jvp(lie(3), (x,), (input_vector(model),))[1]
+
+
+@pytest.mark.parametrize("kind", ["smoothed", "exact", "bypass"])
+def test_closed_form_lie_derivatives_equal_nested_jvp(kind):
+    """Random states (some at the damper's kink v = 0 and the valve's x6 = 0), with and without
+    the road fed forward: the closed forms agree with nested autodiff to rounding, relative to
+    each derivative's size over the sample; for the travel, `h`, `Lf h`, `Lf^2 h` bit for bit
+    (issue 15: the closed form replaced the nested jvps in the controllers)."""
+    from avss_jax.controllers.fbl_sky import sky_lie_derivatives, sky_output
+
+    model = {
+        "smoothed": av.PlantParams().smoothed(),
+        "exact": av.PlantParams(),
+        "bypass": av.PlantParams(bypass=0.5).smoothed(),
+    }[kind]
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(64, 6)) * np.array([0.01, 0.01, 0.2, 0.5, 3e6, 8e-4])
+    X[:4, 3] = X[:4, 2]
+    X[4:8, 5] = 0.0
+    sky = 0.0285
+    cases = [
+        (travel, lambda x, w: lie_derivatives(x, model, w)),
+        (lambda z: sky_output(z, model, sky), lambda x, w: sky_lie_derivatives(x, model, sky, w)),
+    ]
+    for i, (out, closed) in enumerate(cases):
+        for w in (0.0, 0.03):
+            La, ga = jax.vmap(lambda x: _nested_jvp_lie(x, model, out, w))(X)
+            Lb, gb = jax.vmap(lambda x: closed(x, w))(X)
+            La, Lb, ga, gb = map(np.asarray, (La, Lb, ga, gb))
+            assert np.all(np.isfinite(Lb)) and np.all(np.isfinite(gb))
+            scale = np.abs(La).max(axis=0)
+            # the sky output's Lf^4 h by nested jvp sums ms Lf^4 x3 + mu Lf^4 x4, in which the third
+            # time derivative of the suspension force cancels only to rounding: a looser bound there
+            tol = 1e-13 if i == 0 else 1e-11
+            assert np.all(np.abs(La - Lb) <= tol * scale), (i, w, np.abs(La - Lb).max(0) / scale)
+            assert np.all(np.abs(ga - gb) <= 1e-13 * np.abs(ga).max())
+            if i == 0:
+                np.testing.assert_array_equal(La[:, :3], Lb[:, :3])
+
+
 def test_fbl_has_exactly_the_designed_error_dynamics():
     """No road, no saturation, model == plant (smooth): e = y - r_f obeys eq (42).
 

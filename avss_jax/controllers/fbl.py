@@ -12,7 +12,16 @@ from jaxtyping import Array, Float
 
 from .. import poles as _poles
 from ..params import ParameterError, PlantParams, _f, check_nonnegative, check_positive
-from ..plant import drift, input_vector, travel
+from ..plant import (
+    _forces,
+    drift,
+    input_vector,
+    signed_sqrt,
+    smooth_sign,
+    smooth_sign_derivative,
+    smooth_terms_derivatives,
+    travel,
+)
 from ..reference import Prefilter, char_poly
 from ..schema import Poles
 from ._base import AbstractController, AbstractControllerConfig, BuildContext
@@ -21,8 +30,68 @@ from ._base import AbstractController, AbstractControllerConfig, BuildContext
 PAPER_POLES = ((-0.7, 2.43e-7), (-0.7, -2.43e-7), (-0.75, 2.67e-7), (-0.75, -2.67e-7))
 
 
+def lie_terms(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, ""] | float = 0.0) -> dict:
+    """The Lie derivatives of eqs (20)-(23) in closed form, and the intermediate terms that the
+    sky-hook output (`fbl_sky`) reuses.
+
+    With `d = x2 - x1`, `v = x4 - x3`, `F = spring(d) + damper(v) + A x5` (the force on the
+    body, `plant._forces`), `f3 = F / ms`, `f4 = (-F - kt x2) / mu + kt w / mu` (eq (10), the road
+    fed forward when `w` is measured, else 0) and `f5`, `f6` of eqs (3)-(4) (`plant._drift_terms`):
+
+    - `h = d`, `Lf h = v`, `Lf^2 h = f4 - f3`;
+    - `dF/dt = F_d v + F_v Lf^2 h + A f5` along `f`, and `Lf^3 h = (-dF/dt - kt x4) / mu -
+      (dF/dt) / ms`;
+    - `d^2F/dt^2 = F_dd v^2 + F_d Lf^2 h + F_vv (Lf^2 h)^2 + F_v Lf^3 h + A df5/dt` with `df5/dt =
+      grad f5 . f`, and `Lf^4 h = (-d^2F/dt^2 - kt f4) / mu - (d^2F/dt^2) / ms`;
+    - `Lg Lf^3 h = -(1/mu + 1/ms) A (d f5 / d x6) Kv / tau`, `g = [0, 0, 0, 0, 0, Kv / tau]` (eq (9)).
+
+    `F_d, F_dd, F_v, F_vv` and the derivatives of `Phi` come from
+    `plant.smooth_terms_derivatives` and `plant.smooth_sign_derivative`: for a smoothed model
+    (MODEL-NOTES 4) they are exact; for eps = 0 they are those of the exact terms away from
+    their kinks and 0 at them, as the `jvp` of the plant's double `where`. The same values as
+    nested `jax.jvp` of `plant.drift` to rounding (`tests/test_controllers.py`), at ~1/4 of the
+    operations (issue 15).
+
+    **Returns:** a dict with `L` (shape (5,): `[h, Lf h, ..., Lf^4 h]`), `LgLf3h`, and `f4`,
+    `dF` (`dF/dt`) for `fbl_sky.sky_lie_derivatives`.
+    """
+    m = model
+    x1, x2, x3, x4, x5, x6 = (x[i] for i in range(6))
+    d = x2 - x1
+    v = x4 - x3
+    susp, act = _forces(x, m)
+    F = susp + act
+    abs_1, abs_2, sqrt_1, sqrt_2 = smooth_terms_derivatives(v, m.eps_v)
+    F_d = m.ks_lin + 3.0 * m.ks_nl * (d * d)
+    F_dd = 6.0 * m.ks_nl * d
+    F_v = m.bs_lin - m.bs_sym * abs_1 + m.bs_nl * sqrt_1
+    F_vv = -m.bs_sym * abs_2 + m.bs_nl * sqrt_2
+    # Phi = signed_sqrt(z, eps_p), z = Ps - sgn(x6) x5 (plant._drift_terms), and its partials
+    sg = smooth_sign(x6, m.eps_x6)
+    z = m.Ps - sg * x5
+    phi = signed_sqrt(z, m.eps_p)
+    phi_z = smooth_terms_derivatives(z, m.eps_p)[2]
+    phi_5 = -sg * phi_z
+    phi_6 = -smooth_sign_derivative(x6, m.eps_x6) * x5 * phi_z
+    open_ = 1.0 - m.bypass
+    f3 = F / m.ms
+    f4 = (-F - m.kt * x2) / m.mu + m.kt * w / m.mu
+    f5 = open_ * (m.gamma * phi * x6 - m.beta * x5 - m.alpha * m.A * (x3 - x4))
+    f6 = -x6 / m.tau
+    f5_6 = open_ * m.gamma * (phi + x6 * phi_6)  # d f5 / d x6
+    df5 = open_ * (m.gamma * x6 * phi_5 * f5 - m.beta * f5 - m.alpha * m.A * (f3 - f4)) + f5_6 * f6
+    L2 = f4 - f3
+    dF = F_d * v + F_v * L2 + m.A * f5
+    L3 = (-dF - m.kt * x4) / m.mu - dF / m.ms
+    ddF = F_dd * (v * v) + F_d * L2 + F_vv * (L2 * L2) + F_v * L3 + m.A * df5
+    L4 = (-ddF - m.kt * f4) / m.mu - ddF / m.ms
+    dL3_6 = -(m.A * f5_6) / m.mu - (m.A * f5_6) / m.ms
+    return {"L": jnp.stack([d, v, L2, L3, L4]), "LgLf3h": dL3_6 * (m.Kv / m.tau), "f4": f4, "dF": dF}
+
+
 def lie_derivatives(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, ""] | float = 0.0):
-    """`[h, Lf h, Lf^2 h, Lf^3 h, Lf^4 h]` and `Lg Lf^3 h` at `x`, eqs (20)-(23), by nested `jvp`.
+    """`[h, Lf h, Lf^2 h, Lf^3 h, Lf^4 h]` and `Lg Lf^3 h` at `x`, eqs (20)-(23), in closed form
+    (`lie_terms`).
 
     `f` is the drift of `model` (use a smoothed model: the exact `sqrt|v|` damper term has an
     infinite derivative at zero velocity, MODEL-NOTES 4), plus the road term `kt w / mu` when a
@@ -30,20 +99,8 @@ def lie_derivatives(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, "
 
     **Returns:** `(L, LgLf3h)` with `L` of shape (5,).
     """
-    bump = jnp.zeros(6).at[3].set(model.kt * w / model.mu)
-
-    def f(z):
-        return drift(z, model) + bump
-
-    def lie(k):
-        if k == 0:
-            return travel
-        prev = lie(k - 1)
-        return lambda z: jax.jvp(prev, (z,), (f(z),))[1]
-
-    L = jnp.stack([lie(k)(x) for k in range(5)])
-    LgLf3h = jax.jvp(lie(3), (x,), (input_vector(model),))[1]
-    return L, LgLf3h
+    t = lie_terms(x, model, w)
+    return t["L"], t["LgLf3h"]
 
 
 def relative_degree(x: Float[Array, " 6"], model: PlantParams, tol: float = 1e-12) -> int:

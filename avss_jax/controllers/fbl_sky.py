@@ -18,15 +18,14 @@ a damped bounce with `zeta = kt sky ms / (2 (ms + mu) sqrt(kt (ms + mu)))`, 0.3 
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..params import PlantParams, _f, check_nonnegative, check_positive
-from ..plant import drift, input_vector, travel
+from ..plant import travel
 from ..reference import Prefilter, char_poly
 from ._base import AbstractController, BuildContext
-from .fbl import AbstractFBLConfig, linearising_input
+from .fbl import AbstractFBLConfig, lie_terms, linearising_input
 
 
 def sky_output(x: Float[Array, " 6"], model: PlantParams, sky) -> Float[Array, ""]:
@@ -35,21 +34,22 @@ def sky_output(x: Float[Array, " 6"], model: PlantParams, sky) -> Float[Array, "
 
 
 def sky_lie_derivatives(x, model: PlantParams, sky, w=0.0):
-    """`[h, Lf h, ..., Lf^4 h]` and `Lg Lf^3 h` of `sky_output`, by nested `jvp` (as
-    `fbl.lie_derivatives`, eqs (20)-(23))."""
-    bump = jnp.zeros(6).at[3].set(model.kt * w / model.mu)
-
-    def f(z):
-        return drift(z, model) + bump
-
-    def lie(k):
-        if k == 0:
-            return lambda z: sky_output(z, model, sky)
-        prev = lie(k - 1)
-        return lambda z: jax.jvp(prev, (z,), (f(z),))[1]
-
-    L = jnp.stack([lie(k)(x) for k in range(5)])
-    return L, jax.jvp(lie(3), (x,), (input_vector(model),))[1]
+    """`[h, Lf h, ..., Lf^4 h]` and `Lg Lf^3 h` of `sky_output` in closed form, from those of
+    the travel (`fbl.lie_terms`, eqs (20)-(23)): the momentum `p = ms x3 + mu x4` has `Lf p = -kt
+    (x2 - w)`, `Lf^2 p = -kt x4`, `Lf^3 p = -kt f4`, `Lf^4 p = -kt df4/dt` with `df4/dt = (-dF/dt -
+    kt x4) / mu`, and no input term up to `Lf^3 p` (module docstring), so `Lg Lf^3 h` is the
+    travel's."""
+    m = model
+    t = lie_terms(x, m, w)
+    p = [
+        m.ms * x[2] + m.mu * x[3],
+        -m.kt * (x[1] - w),
+        -m.kt * x[3],
+        -m.kt * t["f4"],
+        -m.kt * ((-t["dF"] - m.kt * x[3]) / m.mu),
+    ]
+    k = sky / (m.ms + m.mu)
+    return t["L"] - k * jnp.stack(p), t["LgLf3h"]
 
 
 class SkyFBL(AbstractController):
