@@ -37,8 +37,31 @@ def note_hidden(ax, n_hidden: int) -> None:
         )
 
 
+# Fixed margins in inches around the axes of the run figures (issue 15): `fig.tight_layout()`
+# measured the text on every figure and made `savefig` draw twice, ~45 % of a figure's cost.
+# These are tight_layout's own margins on the paper and open-loop figures (left at most 0.88 in,
+# for tick labels such as "-0.75" and the two-line labels of `control_figure`; right 0.15,
+# bottom 0.59, top 0.36 with the title), with room to spare for wider tick labels.
+MARGINS_IN = {"left": 0.95, "right": 0.15, "bottom": 0.62, "top": 0.4}
+GAP_IN = 0.2  # between the stacked axes of `control_figure` (their x tick labels are shared)
+
+
+def _layout(fig):
+    w, h = fig.get_size_inches()
+    m = MARGINS_IN
+    n = len(fig.axes)
+    axes_h = (h - m["bottom"] - m["top"] - (n - 1) * GAP_IN) / n
+    fig.subplots_adjust(
+        left=m["left"] / w,
+        right=1 - m["right"] / w,
+        bottom=m["bottom"] / h,
+        top=1 - m["top"] / h,
+        hspace=GAP_IN / axes_h,
+    )
+
+
 def _save(fig, path):
-    fig.tight_layout()
+    _layout(fig)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
