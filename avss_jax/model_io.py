@@ -261,8 +261,15 @@ def read_model(
         raise ModelFileError(
             f"{eqx_path}: stored as {dtype}, which JAX cannot hold now (enable jax_enable_x64)"
         )
-    scaling_like = Scaling(*(jnp.zeros((), np_dtype) for _ in _SCALING_FIELDS))
-    skeleton = NNIOLModel.init(file_structure, scaling_like, key=jr.PRNGKey(0), dtype=np_dtype)
+
+    # The skeleton's shapes and dtypes only (`eqx.filter_eval_shape`): every leaf is read from
+    # the file, so initialising it (random weights, one small compilation per layer shape) was
+    # ~1 s of `avss run configs/paper.toml` per NN controller, for nothing (issue 15).
+    def init():
+        scaling_like = Scaling(*(jnp.zeros((), np_dtype) for _ in _SCALING_FIELDS))
+        return NNIOLModel.init(file_structure, scaling_like, key=jr.PRNGKey(0), dtype=np_dtype)
+
+    skeleton = eqx.filter_eval_shape(init)
     try:
         model = eqx.tree_deserialise_leaves(eqx_path, skeleton)
     except Exception as e:  # any failure here means a bad file

@@ -137,9 +137,13 @@ def load_lie(path: str | Path) -> LieNetworks:
         raise ModelFileError(
             f"{eqx_path}: stored as {np_dtype}, which JAX cannot hold now (enable jax_enable_x64)"
         )
-    z = jnp.zeros((), np_dtype)
-    like = LieScaling(jnp.zeros(6, np_dtype), jnp.ones(6, np_dtype), z, z + 1, z, z + 1)
-    skeleton = LieNetworks.init(structure, like, key=jr.PRNGKey(0), dtype=np_dtype)
+
+    def init():  # shapes and dtypes only: every leaf is read from the file (as in model_io)
+        z = jnp.zeros((), np_dtype)
+        like = LieScaling(jnp.zeros(6, np_dtype), jnp.ones(6, np_dtype), z, z + 1, z, z + 1)
+        return LieNetworks.init(structure, like, key=jr.PRNGKey(0), dtype=np_dtype)
+
+    skeleton = eqx.filter_eval_shape(init)
     try:
         nets = eqx.tree_deserialise_leaves(eqx_path, skeleton)
     except Exception as e:  # any failure here means a bad file
