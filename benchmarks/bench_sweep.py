@@ -139,17 +139,64 @@ def run(quick: bool = True) -> dict:
             ja, jb = np.asarray(ja), np.asarray(jb)
             same = max(same or 0.0, float(np.nanmax(np.abs(ja - jb) / np.maximum(np.abs(ja), 1e-300))))
     mem = memory_100k(t_mem)
-    rows.append(("sweep", f"100k scenarios x 2 controllers, {t_mem:g} s horizon: peak RSS",
-                 f"{mem['peak_rss_mib']:.0f} MiB",
-                 f"wall {mem['wall_s']:.0f} s, rc {mem['rc']}, chunk {mem['chunk_size']}"))  # fmt: skip
+    rows.append(_memory_row(mem))
     return {"rows": rows, "raw": {"throughput": res, "max_rel_diff_J_1_vs_2_dev": same, "memory_100k": mem}}
+
+
+def _memory_row(mem: dict) -> tuple:
+    return (
+        "sweep",
+        f"100k scenarios x 2 controllers, {mem['t_final']:g} s horizon: peak RSS",
+        f"{mem['peak_rss_mib']:.0f} MiB",
+        f"wall {mem['wall_s']:.0f} s, rc {mem['rc']}, chunk {mem['chunk_size']}",
+    )
+
+
+def _memory_only(args) -> int:
+    import datetime
+
+    load0 = os.getloadavg()
+    mem = memory_100k(0.05 if args.quick else 5.0)
+    print("  ".join(_memory_row(mem)))
+    if args.json:
+        with open(args.json) as f:
+            out = json.load(f)
+        previous = out["raw"].get("memory_100k")
+        out["raw"]["memory_100k"] = mem
+        out["rows"] = [r for r in out["rows"] if not r[1].startswith("100k")] + [list(_memory_row(mem))]
+        out["raw"].setdefault("merged", []).append(
+            {
+                "command": "python -m benchmarks.bench_sweep --memory-only"
+                + (" --quick" if args.quick else "")
+                + f" --json {os.path.relpath(args.json, ROOT)}",
+                "date": datetime.datetime.now().isoformat(timespec="seconds"),
+                "load_avg_start": load0,
+                "load_avg_end": os.getloadavg(),
+                "replaced": "memory_100k",
+                "previous_wall_s": previous and previous.get("wall_s"),
+                "previous_peak_rss_mib": previous and previous.get("peak_rss_mib"),
+            }
+        )
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(out, f, indent=1)
+        os.replace(tmp, args.json)
+    return 0 if mem.get("rc") == 0 else 1
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer sizes, shorter horizons")
     ap.add_argument("--json", help="also write the raw results here")
+    ap.add_argument(
+        "--memory-only",
+        action="store_true",
+        help="only the 100k-scenario sweep; with --json FILE (existing), replace its 100k row and "
+        "raw['memory_100k'] there and record the replacement in raw['merged'], keeping the rest",
+    )
     args = ap.parse_args(argv)
+    if args.memory_only:
+        return _memory_only(args)
     out = run(quick=args.quick)
     widths = [max(len(str(r[i])) for r in out["rows"]) for i in range(3)]
     for r in out["rows"]:
