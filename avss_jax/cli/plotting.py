@@ -62,7 +62,9 @@ def _layout(fig):
 
 def _save(fig, path):
     _layout(fig)
-    fig.savefig(path, dpi=110)
+    # PNG compression level 1 (of 9; PIL's default 6): the same pixels, written in a fraction of
+    # the time (the zlib encoder was ~15 % of a figure's cost), in somewhat larger files.
+    fig.savefig(path, dpi=110, pil_kwargs={"compress_level": 1})
     plt.close(fig)
 
 
