@@ -76,7 +76,43 @@ def _raise_terminated(signum, frame):
 def main(argv: list[str] | None = None) -> int:
     """The `avss` entry point. **Returns:** the exit code (0, 2 for a user error, 130 for
     SIGINT, 128 + N for SIGTERM/SIGHUP); `--help`, `--version` and argument errors return
-    argparse's code instead of raising `SystemExit`."""
+    argparse's code instead of raising `SystemExit`.
+
+    A finished `avss run` process (the command itself, `argv` from its command line) ends at
+    once after the `atexit` handlers: the interpreter's teardown of JAX's objects and modules was
+    ~0.2 s of a ~3 s open-loop run (issue 15), and nothing is left to write by then."""
+    rc = _main(argv)
+    if argv is None and rc == 0 and _STARTED.get("command") == "run":
+        _quick_exit(rc)
+    return rc
+
+
+_STARTED: dict = {}  # the command `_main` started
+
+
+def _quick_exit(rc: int) -> None:
+    from .. import _runtime
+
+    if not _runtime.is_cli() or _other_threads():
+        return
+    import atexit
+    import os
+
+    atexit._run_exitfuncs()
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except Exception:  # e.g. a closed pipe: the normal exit would not report it either
+            pass
+    os._exit(rc)
+
+
+def _other_threads() -> bool:
+    """A non-daemon thread besides this one (the normal exit would wait for it)."""
+    return any(t is not threading.current_thread() and not t.daemon for t in threading.enumerate())
+
+
+def _main(argv: list[str] | None) -> int:
     parser = make_parser()
     try:
         args = parser.parse_args(argv)
@@ -101,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
             # matplotlib takes ~1 s to import: load it beside the JAX work (which releases the
             # GIL while it compiles, loads and runs); `cmd_run`'s own import then finds it.
             threading.Thread(target=_preload_plotting, daemon=True).start()
+        _STARTED["command"] = args.command
         return COMMANDS[args.command].run(args)
     except (ConfigError, UserError) as e:
         print(f"avss: error: {e}", file=sys.stderr)
