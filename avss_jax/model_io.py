@@ -210,6 +210,15 @@ def _structure_from(sidecar: dict[str, Any], json_path: Path) -> NNIOLStructure:
         raise ModelFileError(f"{json_path}: invalid structure ({e})") from e
 
 
+def _leaf_from_file(f, like):
+    """`eqx.tree_deserialise_leaves`' reader for a skeleton of shapes (`read_model`): a stored
+    array as `jax.device_put(np.load(f))`, a plain copy of its bytes. The default (`jnp.load`)
+    converts each array by an eager op, a small compilation (or cache load) per leaf shape."""
+    if isinstance(like, jax.ShapeDtypeStruct):
+        return jax.device_put(np.load(f))
+    return eqx.default_deserialise_filter_spec(f, like)
+
+
 def load_model(path: str | Path, *, structure: NNIOLStructure | None = None) -> NNIOLModel:
     """Load a model written by `save_model`, verifying it on the way (`read_model` without the
     sidecar)."""
@@ -271,7 +280,7 @@ def read_model(
 
     skeleton = eqx.filter_eval_shape(init)
     try:
-        model = eqx.tree_deserialise_leaves(eqx_path, skeleton)
+        model = eqx.tree_deserialise_leaves(eqx_path, skeleton, filter_spec=_leaf_from_file)
     except Exception as e:  # any failure here means a bad file
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise ModelFileError(f"{eqx_path}: cannot deserialise ({msg})") from e

@@ -26,6 +26,7 @@ from .model_io import (
     ModelFileError,
     _dtype_of,
     _file_sha256,
+    _leaf_from_file,
     _versions,
     hash_arrays,
 )
@@ -145,7 +146,7 @@ def load_lie(path: str | Path) -> LieNetworks:
 
     skeleton = eqx.filter_eval_shape(init)
     try:
-        nets = eqx.tree_deserialise_leaves(eqx_path, skeleton)
+        nets = eqx.tree_deserialise_leaves(eqx_path, skeleton, filter_spec=_leaf_from_file)
     except Exception as e:  # any failure here means a bad file
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise ModelFileError(f"{eqx_path}: cannot deserialise ({msg})") from e
