@@ -93,8 +93,8 @@ _STARTED: dict = {}  # the command `_main` started
 def _quick_exit(rc: int) -> None:
     from .. import _runtime
 
-    if not _runtime.is_cli() or _other_threads():
-        return
+    if not _runtime.is_cli() or _other_threads() or sys.getprofile() or sys.gettrace():
+        return  # a profiler or coverage tracer writes its results in the normal exit
     import atexit
     import os
 
