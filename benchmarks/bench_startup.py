@@ -5,8 +5,9 @@
 Every timing is the wall time of a fresh process (`subprocess.run`), with its own empty
 compilation cache folder (`XDG_CACHE_HOME` in a temporary folder): the first `avss run` of a
 config fills it (cold), the later ones load from it (warm). The commands are interleaved
-(import jax, open loop, paper, paper --ensemble 0, import jax, ...) so they share the load; the
-ratios are ratios of medians:
+(import jax, import avss_jax.cli, open loop, paper, paper --ensemble 0, import jax, ...) so they
+share the load; the ratios are ratios of medians (`import avss_jax.cli` is reported, for what the
+package adds to JAX's import, and is in no ratio):
 
 - `open_loop_over_import_jax`: warm `avss run configs/open_loop.toml` / `python -c "import jax"`
   (target <= 2);
@@ -53,11 +54,12 @@ def run(quick: bool = True) -> dict:
         out = os.path.join(d, "out")
         cmds = {
             "import_jax": [sys.executable, "-c", "import jax"],
+            "import_avss": [sys.executable, "-c", "import avss_jax.cli"],
             "open_loop": _avss() + ["run", "configs/open_loop.toml", "--out", out],
             "paper": _avss() + ["run", "configs/paper.toml", "--out", out],
             "paper_ensemble0": _avss() + ["run", "configs/paper.toml", "--out", out, "--ensemble", "0"],
         }
-        cold = {k: _timed(c, env) for k, c in cmds.items() if k != "import_jax"}
+        cold = {k: _timed(c, env) for k, c in cmds.items() if not k.startswith("import_")}
         nocache = dict(env, AVSS_JAX_CACHE="0")
         ts = {k: [] for k in list(cmds) + ["open_loop_no_cache"]}
         for _ in range(reps):
@@ -71,9 +73,9 @@ def run(quick: bool = True) -> dict:
     rows = [
         (
             "startup",
-            "warm wall s: import jax | open loop | paper --ensemble 0 | paper",
-            f"{med['import_jax']:.2f} | {med['open_loop']:.2f} | {med['paper_ensemble0']:.2f} | "
-            f"{med['paper']:.2f}",
+            "warm wall s: import jax | import avss_jax.cli | open loop | paper --ensemble 0 | paper",
+            f"{med['import_jax']:.2f} | {med['import_avss']:.2f} | {med['open_loop']:.2f} | "
+            f"{med['paper_ensemble0']:.2f} | {med['paper']:.2f}",
             f"open/import x{r_open:.2f}; paper(ens 0)/open x{r_paper0:.2f}, paper/open x{r_paper:.2f}; "
             f"cold open {cold['open_loop']:.1f} s, paper {cold['paper']:.1f} s; "
             f"open loop without cache {med['open_loop_no_cache']:.2f} s",
