@@ -331,14 +331,17 @@ def _cell(v) -> str:
     return str(v)
 
 
-def write_csv(path: str, cols: dict) -> None:
+def write_csv(path: str, cols: dict, block: int = 4096) -> None:
+    """The table as CSV, `block` rows at a time: converting every column to a Python list at once
+    held ~7 million Python numbers for a 100k-scenario sweep, the peak of its memory (issue 15)."""
     names = list(cols)
-    lists = [cols[n].tolist() for n in names]
+    n = len(cols[names[0]]) if names else 0
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(names)
-        for row in zip(*lists):
-            w.writerow([_cell(v) for v in row])
+        for start in range(0, n, block):
+            lists = [cols[k][start : start + block].tolist() for k in names]
+            w.writerows([_cell(v) for v in row] for row in zip(*lists))
 
 
 def write_parquet(path: str, cols: dict) -> None:
