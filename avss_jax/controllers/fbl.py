@@ -13,7 +13,7 @@ from jaxtyping import Array, Float
 from .. import poles as _poles
 from ..params import ParameterError, PlantParams, _f, check_nonnegative, check_positive
 from ..plant import (
-    _forces,
+    _drift_terms,
     drift,
     input_vector,
     signed_sqrt,
@@ -36,7 +36,7 @@ def lie_terms(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, ""] | f
 
     With `d = x2 - x1`, `v = x4 - x3`, `F = spring(d) + damper(v) + A x5` (the force on the
     body, `plant._forces`), `f3 = F / ms`, `f4 = (-F - kt x2) / mu + kt w / mu` (eq (10), the road
-    fed forward when `w` is measured, else 0) and `f5`, `f6` of eqs (3)-(4) (`plant._drift_terms`):
+    fed forward when `w` is measured, else 0) and `f5`, `f6` of eqs (3)-(4), all from `plant._drift_terms`:
 
     - `h = d`, `Lf h = v`, `Lf^2 h = f4 - f3`;
     - `dF/dt = F_d v + F_v Lf^2 h + A f5` along `f`, and `Lf^3 h = (-dF/dt - kt x4) / mu -
@@ -59,8 +59,8 @@ def lie_terms(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, ""] | f
     x1, x2, x3, x4, x5, x6 = (x[i] for i in range(6))
     d = x2 - x1
     v = x4 - x3
-    susp, act = _forces(x, m)
-    F = susp + act
+    _, _, f3, f4, f5, f6 = _drift_terms(x, m)  # f of eqs (8), (11)-(16)
+    f4 = f4 + m.kt * w / m.mu
     abs_1, abs_2, sqrt_1, sqrt_2 = smooth_terms_derivatives(v, m.eps_v)
     F_d = m.ks_lin + 3.0 * m.ks_nl * (d * d)
     F_dd = 6.0 * m.ks_nl * d
@@ -74,10 +74,6 @@ def lie_terms(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, ""] | f
     phi_5 = -sg * phi_z
     phi_6 = -smooth_sign_derivative(x6, m.eps_x6) * x5 * phi_z
     open_ = 1.0 - m.bypass
-    f3 = F / m.ms
-    f4 = (-F - m.kt * x2) / m.mu + m.kt * w / m.mu
-    f5 = open_ * (m.gamma * phi * x6 - m.beta * x5 - m.alpha * m.A * (x3 - x4))
-    f6 = -x6 / m.tau
     f5_6 = open_ * m.gamma * (phi + x6 * phi_6)  # d f5 / d x6
     df5 = open_ * (m.gamma * x6 * phi_5 * f5 - m.beta * f5 - m.alpha * m.A * (f3 - f4)) + f5_6 * f6
     L2 = f4 - f3
