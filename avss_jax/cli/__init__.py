@@ -73,23 +73,6 @@ def _raise_terminated(signum, frame):
     raise Terminated(signum)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """The `avss` entry point. **Returns:** the exit code (0, 2 for a user error, 130 for
-    SIGINT, 128 + N for SIGTERM/SIGHUP); `--help`, `--version` and argument errors return
-    argparse's code instead of raising `SystemExit`.
-
-    A finished `avss run` process (the command itself, `argv` from its command line) ends at
-    once after the `atexit` handlers: the interpreter's teardown of JAX's objects and modules was
-    ~0.2 s of a ~3 s open-loop run (issue 15), and nothing is left to write by then."""
-    rc = _main(argv)
-    if argv is None and rc == 0 and _STARTED.get("command") == "run":
-        _quick_exit(rc)
-    return rc
-
-
-_STARTED: dict = {}  # the command `_main` started
-
-
 def _quick_exit(rc: int) -> None:
     from .. import _runtime
 
@@ -112,7 +95,14 @@ def _other_threads() -> bool:
     return any(t is not threading.current_thread() and not t.daemon for t in threading.enumerate())
 
 
-def _main(argv: list[str] | None) -> int:
+def main(argv: list[str] | None = None) -> int:
+    """The `avss` entry point. **Returns:** the exit code (0, 2 for a user error, 130 for
+    SIGINT, 128 + N for SIGTERM/SIGHUP); `--help`, `--version` and argument errors return
+    argparse's code instead of raising `SystemExit`.
+
+    A finished `avss run` process (the command itself, `argv` from its command line) ends at
+    once after the `atexit` handlers: the interpreter's teardown of JAX's objects and modules was
+    ~0.2 s of a ~3 s open-loop run (issue 15), and nothing is left to write by then."""
     parser = make_parser()
     try:
         args = parser.parse_args(argv)
@@ -137,8 +127,10 @@ def _main(argv: list[str] | None) -> int:
             # matplotlib takes ~1 s to import: load it beside the JAX work (which releases the
             # GIL while it compiles, loads and runs); `cmd_run`'s own import then finds it.
             threading.Thread(target=_preload_plotting, daemon=True).start()
-        _STARTED["command"] = args.command
-        return COMMANDS[args.command].run(args)
+        rc = COMMANDS[args.command].run(args)
+        if args.command == "run" and rc == 0 and argv is None:
+            _quick_exit(rc)
+        return rc
     except (ConfigError, UserError) as e:
         print(f"avss: error: {e}", file=sys.stderr)
         return 2
