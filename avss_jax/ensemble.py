@@ -78,7 +78,14 @@ def _evaluate(plant, x0, road, controller, reference, sim, settings):
     return compute_metrics(sol, plant, reference, settings, sim.n_steps * sim.Ts)
 
 
-_evaluate_members = eqx.filter_jit(eqx.filter_vmap(_evaluate, in_axes=(0, 0, None, None, None, None, None)))
+def members_metrics(plants, x0, road, controller, reference, sim, settings) -> dict[str, Array]:
+    """`evaluate_members`, not jitted (`avss run` compiles it through `cli.programs`)."""
+    return eqx.filter_vmap(_evaluate, in_axes=(0, 0, None, None, None, None, None))(
+        plants, x0, road, controller, reference, sim, settings
+    )
+
+
+_evaluate_members = eqx.filter_jit(members_metrics)
 
 
 def evaluate_members(

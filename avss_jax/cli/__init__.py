@@ -62,13 +62,6 @@ def make_parser() -> argparse.ArgumentParser:
 CHECK_OUT = ("run", "identify", "tune")
 
 
-def _preload_plotting():
-    try:
-        from . import plotting  # noqa: F401
-    except Exception:  # the import in `cmd_run` reports it
-        pass
-
-
 def _raise_terminated(signum, frame):
     raise Terminated(signum)
 
@@ -123,10 +116,6 @@ def main(argv: list[str] | None = None) -> int:
             check_out(args.out)
         if args.command != "sweep":  # `avss sweep` says it once its processes have joined
             print(f"[avss {args.command}] {_runtime.describe()}", flush=True)
-        if args.command == "run" and _runtime.is_cli():
-            # matplotlib takes ~1 s to import: load it beside the JAX work (which releases the
-            # GIL while it compiles, loads and runs); `cmd_run`'s own import then finds it.
-            threading.Thread(target=_preload_plotting, daemon=True).start()
         rc = COMMANDS[args.command].run(args)
         if args.command == "run" and rc == 0 and argv is None:
             _quick_exit(rc)

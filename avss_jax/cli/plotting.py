@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import matplotlib
 
 matplotlib.use("Agg")
@@ -110,20 +108,32 @@ def control_figure(t, us: dict, u_max, path, title="Control input (Figs 8, 9)"):
     _save(fig, path)
 
 
-def write_run_figures(out_dir, t, w, y_ref, ys, us, u_max):
-    fig_dir = os.path.join(out_dir, "figures")
-    os.makedirs(fig_dir, exist_ok=True)
-    road_figure(t, w, os.path.join(fig_dir, "road.png"))
-    travel_figure(t, y_ref, ys, os.path.join(fig_dir, "travel.png"))
-    control_figure(t, us, u_max, os.path.join(fig_dir, "control.png"))
-    for name in ys:
-        travel_figure(
-            t,
-            y_ref,
-            {name: ys[name]},
-            os.path.join(fig_dir, f"travel_{name}.png"),
-            title=f"Suspension travel: {name}",
-        )
+def draw(jobs) -> None:
+    """Draw `(function, arguments, axes)` jobs (`cli.figure_workers`) in this process."""
+    for name, args, _ in jobs:
+        globals()[name](*args)
+
+
+def write_run_figures(fig_dir, t, w, y_ref, ys, us, u_max):
+    """Every figure of `avss run` in `fig_dir`: road (Fig. 3), travel (Figs 6, 7) of all and of
+    each controller, control (Figs 8, 9)."""
+    from .figure_workers import run_figure_jobs
+
+    draw(run_figure_jobs(fig_dir, t, w, y_ref, ys, us, u_max))
+
+
+def serve() -> None:
+    """A figure worker's life (`cli.figure_workers`): pickled jobs from stdin, drawn one by one
+    until stdin closes."""
+    import pickle
+    import sys
+
+    while True:
+        try:
+            job = pickle.load(sys.stdin.buffer)
+        except EOFError:
+            return
+        draw([job])
 
 
 def loss_figure(history, path, selected=None):

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import threading
+from functools import partial
 
 import numpy as np
 
@@ -24,69 +26,126 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    import jax
-
-    from ..ensemble import evaluate_members, perturb, spread
-    from ..experiment import evaluate_jit
-    from ..metrics import step_metrics
-    from .report import table4_markdown
-
-    step_metrics = jax.jit(step_metrics)  # one cached executable, not ~400 eager ops (issue 15)
+    from .. import _runtime
+    from ..ensemble import perturb
 
     sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
     cfg, scen = read_config(args.config, sets, scenario=True)
     ens = cfg["ensemble"]
     members = perturb(scen.plant, ens["n"], ens["rel"], ens["seed"]) if ens["n"] > 0 else None
-    results = {}
-    for name, ctrl in scen.controllers.items():
-        sol, m = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
-        mm = metrics_to_json(m)
+    programs, calls = _programs(scen, members)
+    workers = None
+    if _runtime.is_cli():  # the figures' matplotlib loads beside the JAX work (issue 15)
+        from .figure_workers import MIN_AXES, FigureWorkers
+
+        if 3 + 2 * len(scen.controllers) >= MIN_AXES:
+            workers = FigureWorkers(min(_runtime.cores(), 4))
+        else:
+            threading.Thread(target=_preload_plotting, daemon=True).start()
+    try:
+        return _run(args, cfg, scen, members, programs, workers, *calls)
+    finally:
+        if workers is not None:
+            workers.close()
+        if programs is not None:
+            programs.close()
+
+
+def _programs(scen, members):
+    """`(programs, (evaluate, evaluate_members, step_metrics))`: through `cli.programs` (kept on
+    disk, their entries read in background threads from now on) for the `avss` command with its
+    cache on; else jitted in this process."""
+    import jax
+
+    from ..ensemble import evaluate_members, members_metrics
+    from ..experiment import evaluate, evaluate_jit
+    from ..metrics import step_metrics
+    from .programs import for_this_process
+
+    programs = for_this_process()
+    if programs is None:  # one cached executable for step_metrics, not ~400 eager ops
+        return None, (evaluate_jit, evaluate_members, jax.jit(step_metrics))
+    rest = (scen.road, None, scen.reference, scen.sim, scen.metrics)
+    for ctrl in scen.controllers.values():
+        args = rest[:1] + (ctrl,) + rest[2:]
+        programs.prefetch(evaluate, scen.plant, *args)
         if members is not None:
-            mem = evaluate_members(*members, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
-            mm["ensemble"] = dict(
-                spread(mem, bool(m["meets_requirements"])), rel=ens["rel"], seed=ens["seed"]
+            programs.prefetch(members_metrics, *members, *args)
+    calls = (partial(programs.call, f) for f in (evaluate, members_metrics, step_metrics))
+    return programs, tuple(calls)
+
+
+def _preload_plotting():
+    try:
+        from . import plotting  # noqa: F401
+    except Exception:  # the import in `_run` reports it
+        pass
+
+
+def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_members, step_metrics) -> int:
+    from ..ensemble import spread
+    from .figure_workers import controller_figure_job, summary_figure_jobs
+    from .report import table4_markdown
+
+    ens = cfg["ensemble"]
+    # The output folder is opened first, so that figure workers can draw each controller's
+    # figure as soon as it has run (`cli.figure_workers`); a failure still leaves no folder.
+    with AtomicDir(args.out) as tmp:
+        fig_dir = os.path.join(tmp, "figures")
+        os.makedirs(fig_dir)
+        results = {}
+        for name, ctrl in scen.controllers.items():
+            sol, m = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+            mm = metrics_to_json(m)
+            if members is not None:
+                mem = evaluate_members(*members, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+                mm["ensemble"] = dict(
+                    spread(mem, bool(m["meets_requirements"])), rel=ens["rel"], seed=ens["seed"]
+                )
+            rise, over, sse = step_metrics(
+                sol.t,
+                sol.y,
+                scen.reference,
+                scen.sim.n_steps * scen.sim.Ts,
+                scen.metrics.step_window,
+                valid=np.arange(sol.t.shape[0]) < int(sol.k_fail),
             )
-        rise, over, sse = step_metrics(
-            sol.t,
-            sol.y,
-            scen.reference,
-            scen.sim.n_steps * scen.sim.Ts,
-            scen.metrics.step_window,
-            valid=np.arange(sol.t.shape[0]) < int(sol.k_fail),
-        )
-        mm["per_step"] = {
-            "t": to_jsonable(scen.reference.times),
-            "level": to_jsonable(scen.reference.levels),
-            "rise_time_s": to_jsonable(rise),
-            "overshoot_pct": to_jsonable(over),
-            "steady_state_error_pct": to_jsonable(sse),
-        }
-        results[name] = (sol, mm)
-        print(
-            f"[avss run] {name:>12s}: status={mm['status']:<18s} J={_fmt(mm['J'])} "
-            f"rise={_fmt(mm['rise_time_s'])} s overshoot={_fmt(mm['overshoot_pct'])} % "
-            f"peak|u|={_fmt(mm['control_peak_pct'])} %",
-            flush=True,
-        )
-        if members is not None:
-            e = mm["ensemble"]
-            rng = lambda k: f"{_fmt(e[k]['min']).strip()}..{_fmt(e[k]['max']).strip()}"  # noqa: E731
+            mm["per_step"] = {
+                "t": to_jsonable(scen.reference.times),
+                "level": to_jsonable(scen.reference.levels),
+                "rise_time_s": to_jsonable(rise),
+                "overshoot_pct": to_jsonable(over),
+                "steady_state_error_pct": to_jsonable(sse),
+            }
+            results[name] = (sol, mm)
+            if workers is not None:
+                t, y_ref = np.asarray(sol.t), np.asarray(sol.y_ref)
+                workers.submit(controller_figure_job(fig_dir, t, y_ref, name, np.asarray(sol.y)))
             print(
-                f"[avss run] {'':>12s}  ensemble of {e['n']} (rel {e['rel']:g}): J {rng('J')}, "
-                f"rise {rng('rise_time_s')} s, overshoot {rng('overshoot_pct')} %, "
-                f"{e['n_meet']}/{e['n']} meet the requirements: {e['verdict']}",
+                f"[avss run] {name:>12s}: status={mm['status']:<18s} J={_fmt(mm['J'])} "
+                f"rise={_fmt(mm['rise_time_s'])} s overshoot={_fmt(mm['overshoot_pct'])} % "
+                f"peak|u|={_fmt(mm['control_peak_pct'])} %",
                 flush=True,
             )
-    passive = [c["name"] for c in cfg["controllers"] if c["kind"] == "passive"]
-    if passive:  # issue 17: comfort and road holding relative to the passive baseline
-        from ..metrics import ratios_to_passive
+            if members is not None:
+                e = mm["ensemble"]
+                rng = lambda k: f"{_fmt(e[k]['min']).strip()}..{_fmt(e[k]['max']).strip()}"  # noqa: E731
+                print(
+                    f"[avss run] {'':>12s}  ensemble of {e['n']} (rel {e['rel']:g}): J {rng('J')}, "
+                    f"rise {rng('rise_time_s')} s, overshoot {rng('overshoot_pct')} %, "
+                    f"{e['n_meet']}/{e['n']} meet the requirements: {e['verdict']}",
+                    flush=True,
+                )
+        passive = [c["name"] for c in cfg["controllers"] if c["kind"] == "passive"]
+        if passive:  # issue 17: comfort and road holding relative to the passive baseline
+            from ..metrics import ratios_to_passive
 
-        base = results[passive[0]][1]
-        for name, (_, mm) in results.items():
-            ratio = ratios_to_passive({k: v for k, v in mm.items() if v is not None}, base)
-            mm["ratio_to_passive"] = {"passive": passive[0], **{k: to_jsonable(v) for k, v in ratio.items()}}
-    first = next(iter(results.values()))[0]
-    with AtomicDir(args.out) as tmp:
+            base = results[passive[0]][1]
+            for name, (_, mm) in results.items():
+                ratio = ratios_to_passive({k: v for k, v in mm.items() if v is not None}, base)
+                ratio = {k: to_jsonable(v) for k, v in ratio.items()}
+                mm["ratio_to_passive"] = {"passive": passive[0], **ratio}
+        first = next(iter(results.values()))[0]
         write_toml(os.path.join(tmp, "config.toml"), cfg)
         arrays = {
             "t": np.asarray(first.t),
@@ -102,10 +161,8 @@ def run(args) -> int:
             json.dump({n: m for n, (_, m) in results.items()}, f, indent=2)
         with open(os.path.join(tmp, "table4.md"), "w") as f:
             f.write(table4_markdown({n: m for n, (_, m) in results.items()}, cfg))
-        from .plotting import write_run_figures  # matplotlib loads only to draw (issue 15)
-
-        write_run_figures(
-            tmp,
+        figures = (
+            fig_dir,
             arrays["t"],
             arrays["w"],
             arrays["y_ref"],
@@ -113,6 +170,16 @@ def run(args) -> int:
             {n: arrays[f"{n}.u"] for n in results},
             float(scen.metrics.u_max),
         )
+        if workers is not None:  # the figures of all controllers; each one's is drawn already
+            for job in summary_figure_jobs(*figures):
+                workers.submit(job)
+            workers.finish()
+        else:
+            from .plotting import write_run_figures  # matplotlib loads only to draw (issue 15)
+
+            write_run_figures(*figures)
+    if programs is not None:
+        print(f"[avss run] {programs.describe()}")
     print(f"[avss run] wrote {args.out}/ (config.toml, trajectories.npz, metrics.json, table4.md, figures/)")
     return 0
 

@@ -1,0 +1,139 @@
+"""`avss run`'s figures drawn in worker processes (issue 15, "commands that answer in seconds").
+
+Matplotlib takes ~0.6 s to import and ~0.06 s per axes to draw: the paper config's twelve figures
+were 1.4 s of a 5 s warm `avss run configs/paper.toml --ensemble 0` on the 2-core machine of
+`benchmarks/results.json`. `FigureWorkers(n)` starts `n` Python processes; each loads
+`cli/plotting.py` alone (by its path: importing `avss_jax.cli.plotting` would run
+`avss_jax/__init__.py` and import JAX) and imports matplotlib while the command computes. The
+command `submit`s each controller's figure as soon as that controller has run, so the drawing
+overlaps the next controllers' work, then the figures of all of them, and `finish` waits. A job
+goes to the worker with the least work queued (counted in axes). The pixels are those of the
+same functions in the command's own process (tested). A worker that fails is an error of the
+command, named by the worker's last line of stderr; `close()` ends the workers (a command that
+failed before its figures).
+
+Used by the `avss` command (`_runtime.is_cli()`) when a run has at least `MIN_AXES` axes: a
+worker costs ~0.7 s of CPU to start, which on the 2-core machine made the open loop's four
+figures (five axes) 0.3 s slower and the paper's twelve (21 axes) faster. Smaller runs draw in
+the command's process, with matplotlib imported by a thread beside the JAX work, and so does
+`cli.main([...])` called from Python.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import queue
+import subprocess
+import sys
+import threading
+
+MIN_AXES = 12
+PLOTTING = os.path.join(os.path.dirname(os.path.abspath(__file__)), "plotting.py")
+_BOOT = (
+    "import importlib.util, sys; "
+    "s = importlib.util.spec_from_file_location('avss_plotting', sys.argv[1]); "
+    "m = importlib.util.module_from_spec(s); s.loader.exec_module(m); m.serve()"
+)
+
+
+def controller_figure_job(fig_dir, t, y_ref, name, y) -> tuple[str, tuple, float]:
+    """`travel_NAME.png`, one controller's travel (Figs 6, 7), as a `(function, arguments,
+    axes)` job of `cli.plotting`."""
+    path = os.path.join(fig_dir, f"travel_{name}.png")
+    return ("travel_figure", (t, y_ref, {name: y}, path, f"Suspension travel: {name}"), 1.0)
+
+
+def summary_figure_jobs(fig_dir, t, w, y_ref, ys, us, u_max) -> list[tuple[str, tuple, float]]:
+    """The figures of all controllers: road (Fig. 3), travel (Figs 6, 7), control (Figs 8, 9)."""
+    return [
+        ("road_figure", (t, w, os.path.join(fig_dir, "road.png")), 1.0),
+        ("travel_figure", (t, y_ref, ys, os.path.join(fig_dir, "travel.png")), 1.0),
+        # stacked axes cost ~0.6 of a figure each (measured)
+        ("control_figure", (t, us, u_max, os.path.join(fig_dir, "control.png")), 0.6 * len(us) + 0.6),
+    ]
+
+
+def run_figure_jobs(fig_dir, t, w, y_ref, ys, us, u_max) -> list[tuple[str, tuple, float]]:
+    """Every figure of `avss run`."""
+    jobs = summary_figure_jobs(fig_dir, t, w, y_ref, ys, us, u_max)
+    return jobs + [controller_figure_job(fig_dir, t, y_ref, n, y) for n, y in ys.items()]
+
+
+class FigureWorkers:
+    """`n` figure processes (module docstring)."""
+
+    def __init__(self, n: int):
+        self.procs, self.queues, self.writers, self.load = [], [], [], []
+        try:
+            for _ in range(max(1, n)):
+                p = subprocess.Popen(
+                    [sys.executable, "-c", _BOOT, PLOTTING],
+                    stdin=subprocess.PIPE,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.PIPE,
+                )
+                q: queue.Queue = queue.Queue()
+                # A job is ~100 kB, more than a pipe holds: a thread per worker feeds it, so that
+                # the command never waits for a worker that is still importing matplotlib.
+                th = threading.Thread(target=_feed, args=(p, q), daemon=True)
+                th.start()
+                self.procs.append(p)
+                self.queues.append(q)
+                self.writers.append(th)
+                self.load.append(0.0)
+        except OSError:  # no process could be started: `finish` draws in this process
+            self.close()
+        self._local: list = []
+
+    def submit(self, job) -> None:
+        if not self.procs:
+            self._local.append(job)
+            return
+        i = self.load.index(min(self.load))
+        self.load[i] += job[2]
+        self.queues[i].put(job)
+
+    def finish(self) -> None:
+        """Wait for every submitted figure; raises `RuntimeError` if a worker failed."""
+        if not self.procs:
+            from .plotting import draw
+
+            draw(self._local)
+            return
+        try:
+            for q in self.queues:
+                q.put(None)
+            for th in self.writers:
+                th.join()
+            for p in self.procs:
+                err = p.stderr.read().decode(errors="replace").strip()
+                if p.wait() != 0:
+                    last = err.splitlines()[-1] if err else "no message"
+                    raise RuntimeError(f"a figure worker failed (exit {p.returncode}): {last}")
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+            for f in (p.stdin, p.stderr):
+                if f is not None and not f.closed:
+                    try:
+                        f.close()
+                    except OSError:
+                        pass
+        self.procs = []
+
+
+def _feed(p, q) -> None:
+    """Pickle the jobs of queue `q` to worker `p`'s stdin until `None`, then close it."""
+    try:
+        while (job := q.get()) is not None:
+            pickle.dump(job, p.stdin, protocol=4)
+            p.stdin.flush()
+        p.stdin.close()
+    except (OSError, ValueError):  # the worker died (`finish` reports its exit) or was closed
+        pass
