@@ -15,15 +15,19 @@ The key is a SHA-256 of everything the executable depends on:
 - the bytes of every `.py` file of the `avss_jax` package (any edit of the code is a new key);
 - the versions of jax, jaxlib and equinox, the backend and its version, the device count, the
   `XLA_FLAGS` (instruction set) and `jax_enable_x64`;
-- the function (module and name), and the arguments with every array replaced by its shape and
+- the function (module, name, bytecode), and the arguments with every array replaced by its shape and
   dtype: the static fields and non-array leaves (the controller's kind, `saturate`, the
   horizon, `n_steps`, ...) are pickled as they are, so a change of any of them is a new key.
 
 Array *values* are not in the key (they are the program's inputs, as under `jit`), so another
 `plant.ms` or pole set loads the same program. An entry that cannot be read (truncated, from an
-older jaxlib, corrupt) is compiled again and overwritten; an entry is written to a temporary
-file and renamed, so a concurrent or interrupted run leaves whole files only. Arguments that
-cannot be pickled are compiled as under `filter_jit`, without an entry. The folder is
+older jaxlib, corrupt, or one that fails when run) is compiled again and overwritten; an entry
+is written to a temporary file and renamed, so a concurrent or interrupted run leaves whole
+files only; the folder keeps the `MAX_ENTRIES` newest. Arguments that cannot be pickled (a
+closure) and programs with kernels other than LAPACK's (a host callback) are compiled as under
+`filter_jit`, without an entry. An entry is compiled afresh rather than taken from JAX's
+compilation cache (an executable loaded from there serializes without its machine code), so the
+first run after an edit of the code compiles its programs once more. The folder is
 `$XDG_CACHE_HOME/avss_jax/programs` (with the compilation cache; `AVSS_JAX_CACHE=0` switches
 both off). Load only entries this user wrote: unpickling an executable runs code.
 """
@@ -43,6 +47,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
+MAX_ENTRIES = 128  # ~0.1-2 MB each
 _FINGERPRINT: list = []
 
 
@@ -288,3 +293,15 @@ class Programs:
                 os.remove(tmp)
             except OSError:
                 pass
+        self._prune()
+
+    def _prune(self) -> None:
+        """Keep the `MAX_ENTRIES` most recently written entries (each edit of the code makes new
+        keys; the old entries would otherwise pile up)."""
+        try:
+            entries = [e for e in os.scandir(self.folder) if e.name.endswith(".pkl")]
+            entries.sort(key=lambda e: e.stat().st_mtime, reverse=True)
+            for e in entries[MAX_ENTRIES:]:
+                os.remove(e.path)
+        except OSError:  # another process pruned first
+            pass
