@@ -26,6 +26,7 @@ import pickle
 import queue
 import subprocess
 import sys
+import tempfile
 import threading
 
 MIN_AXES = 12
@@ -67,12 +68,15 @@ class FigureWorkers:
         self.procs, self.queues, self.writers, self.load = [], [], [], []
         try:
             for _ in range(max(1, n)):
+                # stderr to a file, not a pipe: a worker that writes much to it cannot block
+                err = tempfile.TemporaryFile()
                 p = subprocess.Popen(
                     [sys.executable, "-c", _BOOT, PLOTTING],
                     stdin=subprocess.PIPE,
                     stdout=subprocess.DEVNULL,
-                    stderr=subprocess.PIPE,
+                    stderr=err,
                 )
+                p.err = err
                 q: queue.Queue = queue.Queue()
                 # A job is ~100 kB, more than a pipe holds: a thread per worker feeds it, so that
                 # the command never waits for a worker that is still importing matplotlib.
@@ -107,25 +111,28 @@ class FigureWorkers:
             for th in self.writers:
                 th.join()
             for p in self.procs:
-                err = p.stderr.read().decode(errors="replace").strip()
                 if p.wait() != 0:
+                    p.err.seek(0)
+                    err = p.err.read().decode(errors="replace").strip()
                     last = err.splitlines()[-1] if err else "no message"
                     raise RuntimeError(f"a figure worker failed (exit {p.returncode}): {last}")
         finally:
             self.close()
 
     def close(self) -> None:
+        for q in self.queues:  # ends the feeding threads
+            q.put(None)
         for p in self.procs:
             if p.poll() is None:
                 p.kill()
                 p.wait()
-            for f in (p.stdin, p.stderr):
+            for f in (p.stdin, p.err):
                 if f is not None and not f.closed:
                     try:
                         f.close()
                     except OSError:
                         pass
-        self.procs = []
+        self.procs, self.queues = [], []
 
 
 def _feed(p, q) -> None:

@@ -171,7 +171,11 @@ def am_coefficients(poles, domain: str, T_model: float) -> np.ndarray:
     re, im = _poles.to_arrays(poles)
     p = np.asarray(re) + 1j * np.asarray(im)
     z = np.exp(p * T_model) if domain == "continuous" else p
-    return np.asarray(char_poly(jnp.asarray(z)))
+    return np.asarray(_char_poly_jit(jnp.asarray(z)))
+
+
+# one compiled call at build, not ~20 eager operations (each a dispatch of its own; issue 15)
+_char_poly_jit = jax.jit(char_poly)
 
 
 def model_hold(Ts_model: float | None, Ts: float, model_file: str) -> int:
