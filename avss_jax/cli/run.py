@@ -83,6 +83,8 @@ def _preload_plotting():
 
 
 def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_members, step_metrics) -> int:
+    import jax
+
     from ..ensemble import spread
     from .figure_workers import controller_figure_job, summary_figure_jobs
     from .report import table4_markdown
@@ -96,9 +98,11 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
         results = {}
         for name, ctrl in scen.controllers.items():
             sol, m = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+            m = jax.device_get(m)  # one transfer, not one per metric
             mm = metrics_to_json(m)
             if members is not None:
                 mem = evaluate_members(*members, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+                mem = jax.device_get(mem)
                 mm["ensemble"] = dict(
                     spread(mem, bool(m["meets_requirements"])), rel=ens["rel"], seed=ens["seed"]
                 )
