@@ -36,9 +36,11 @@ name = "pid"
 kind = "pid"
 """
 # Five controllers: 3 + 2 * 5 = 13 axes, enough for `avss run` to draw with its figure workers.
-FIVE = SHORT + "".join(
-    f'[[controllers]]\nname = "pid{i}"\nkind = "pid"\nKp = {1.0 + i}\n' for i in range(3)
-) + '[[controllers]]\nname = "passive"\nkind = "passive"\n'
+FIVE = (
+    SHORT
+    + "".join(f'[[controllers]]\nname = "pid{i}"\nkind = "pid"\nKp = {1.0 + i}\n' for i in range(3))
+    + '[[controllers]]\nname = "passive"\nkind = "passive"\n'
+)
 
 
 def _scenario(tmp_path, text=SHORT, sets=()):

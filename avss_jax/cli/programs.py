@@ -23,7 +23,7 @@ Array *values* are not in the key (they are the program's inputs, as under `jit`
 `plant.ms` or pole set loads the same program. An entry that cannot be read (truncated, from an
 older jaxlib, corrupt, or one that fails when run) is compiled again and overwritten; an entry
 is written to a temporary file and renamed, so a concurrent or interrupted run leaves whole
-files only; the folder keeps the `MAX_ENTRIES` newest. Arguments that cannot be pickled (a
+files only; the folder keeps the `MAX_ENTRIES` most recently used. Arguments that cannot be pickled (a
 closure) and programs with kernels other than LAPACK's (a host callback) are compiled as under
 `filter_jit`, without an entry. An entry is compiled afresh rather than taken from JAX's
 compilation cache (an executable loaded from there serializes without its machine code), so the
@@ -149,6 +149,7 @@ class Programs:
         self.folder = folder
         self._mem: dict = {}
         self._pending: dict = {}
+        self._jitted: dict = {}
         self._pool = None
         self.loaded = self.compiled = self.reused = 0
 
@@ -178,7 +179,10 @@ class Programs:
         dyn, static = eqx.partition(tree, eqx.is_array)
         leaves, in_def = jax.tree_util.tree_flatten(dyn)
         key = self._key(fn, tree)
-        if key is not None and key in self._mem:
+        if key is None:  # no stable key: as `filter_jit` (traced once per structure, no entry)
+            self.compiled += 1
+            return self._jitted.setdefault(fn, eqx.filter_jit(fn))(*args, **kwargs)
+        if key in self._mem:
             self.reused += 1
             compiled, out_def = self._mem[key]
             return jax.tree_util.tree_unflatten(out_def, compiled(*leaves))
@@ -196,8 +200,7 @@ class Programs:
             compiled, out_def = self._compile(fn, in_def, static, leaves, key)
             out = compiled(*leaves)
             self.compiled += 1
-        if key is not None:
-            self._mem[key] = (compiled, out_def)
+        self._mem[key] = (compiled, out_def)
         return jax.tree_util.tree_unflatten(out_def, out)
 
     def describe(self) -> str:
@@ -232,9 +235,14 @@ class Programs:
             compiled = serialize_executable.deserialize_and_load(
                 payload, in_tree, out_tree, execution_devices=jax.devices()[:1]
             )
-            return compiled, jax.tree_util.tree_structure(pickle.loads(skeleton))
+            out_def = jax.tree_util.tree_structure(pickle.loads(skeleton))
         except Exception:  # unreadable: compile again, and overwrite it
             return None
+        try:
+            os.utime(path)  # used now: `_prune` keeps the most recently used entries
+        except OSError:
+            pass
+        return compiled, out_def
 
     def _compile(self, fn, in_def, static, leaves, key):
         out_defs = []
@@ -296,8 +304,8 @@ class Programs:
         self._prune()
 
     def _prune(self) -> None:
-        """Keep the `MAX_ENTRIES` most recently written entries (each edit of the code makes new
-        keys; the old entries would otherwise pile up)."""
+        """Keep the `MAX_ENTRIES` most recently written or loaded entries (each edit of the code
+        makes new keys; the old entries would otherwise pile up)."""
         try:
             entries = [e for e in os.scandir(self.folder) if e.name.endswith(".pkl")]
             entries.sort(key=lambda e: e.stat().st_mtime, reverse=True)

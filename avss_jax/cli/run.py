@@ -65,9 +65,8 @@ def _programs(scen, members):
     programs = for_this_process()
     if programs is None:  # one cached executable for step_metrics, not ~400 eager ops
         return None, (evaluate_jit, evaluate_members, jax.jit(step_metrics))
-    rest = (scen.road, None, scen.reference, scen.sim, scen.metrics)
     for ctrl in scen.controllers.values():
-        args = rest[:1] + (ctrl,) + rest[2:]
+        args = (scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
         programs.prefetch(evaluate, scen.plant, *args)
         if members is not None:
             programs.prefetch(members_metrics, *members, *args)
