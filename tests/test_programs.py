@@ -35,11 +35,14 @@ n = 2
 name = "pid"
 kind = "pid"
 """
-# Five controllers: 3 + 2 * 5 = 13 axes, enough for `avss run` to draw with its figure workers.
+# Five controllers, 3 + 2 * 5 = 13 axes: enough for `avss run` to draw with its figure workers.
+# The NPC solves with LAPACK, whose kernels a loaded program must bind itself (else exit 139).
 FIVE = (
     SHORT
-    + "".join(f'[[controllers]]\nname = "pid{i}"\nkind = "pid"\nKp = {1.0 + i}\n' for i in range(3))
+    + "".join(f'[[controllers]]\nname = "pid{i}"\nkind = "pid"\nKp = {1.0 + i}\n' for i in range(2))
     + '[[controllers]]\nname = "passive"\nkind = "passive"\n'
+    + f'[[controllers]]\nname = "npc"\nkind = "npc"\nmodel_file = "{ROOT}/models/rich"\n'
+    + "horizon = 2\nn_iter = 1\n"
 )
 
 
@@ -150,6 +153,6 @@ def test_avss_run_warm_is_the_in_process_run(tmp_path, capsys):
         assert r.returncode == 0, r.stderr
         lines.append([x for x in r.stdout.splitlines() if "programs:" in x][0])
         assert _digests(out) == want, run
-    # cold: evaluate (pid, passive), the ensemble's members (pid, passive), step_metrics
-    assert "0 loaded, 5 compiled" in lines[0], lines[0]
-    assert "5 loaded, 0 compiled" in lines[1], lines[1]
+    # cold: evaluate and the ensemble's members for pid, passive and npc, and step_metrics
+    assert "0 loaded, 7 compiled" in lines[0], lines[0]
+    assert "7 loaded, 0 compiled" in lines[1], lines[1]
