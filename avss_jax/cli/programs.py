@@ -164,7 +164,9 @@ class Programs:
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
-            self._pool = ThreadPoolExecutor(max(1, min(os.cpu_count() or 1, 4)))
+            from .. import _runtime
+
+            self._pool = ThreadPoolExecutor(min(_runtime.cores(), 4))
         self._pending[key] = self._pool.submit(self._read, key)
 
     def close(self) -> None:
@@ -180,8 +182,10 @@ class Programs:
         leaves, in_def = jax.tree_util.tree_flatten(dyn)
         key = self._key(fn, tree)
         if key is None:  # no stable key: as `filter_jit` (traced once per structure, no entry)
-            self.compiled += 1
-            return self._jitted.setdefault(fn, eqx.filter_jit(fn))(*args, **kwargs)
+            if fn not in self._jitted:
+                self._jitted[fn] = eqx.filter_jit(fn)
+                self.compiled += 1
+            return self._jitted[fn](*args, **kwargs)
         if key in self._mem:
             self.reused += 1
             compiled, out_def = self._mem[key]

@@ -94,7 +94,7 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
     with AtomicDir(args.out) as tmp:
         fig_dir = os.path.join(tmp, "figures")
         os.makedirs(fig_dir)
-        results = {}
+        results, arrays = {}, {}  # metrics (JSON) and trajectories (NumPy) by controller
         for name, ctrl in scen.controllers.items():
             sol, m = evaluate_jit(scen.plant, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
             m = jax.device_get(m)  # one transfer, not one per metric
@@ -120,10 +120,14 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
                 "overshoot_pct": to_jsonable(over),
                 "steady_state_error_pct": to_jsonable(sse),
             }
-            results[name] = (sol, mm)
+            results[name] = mm
+            if not arrays:  # shared by every controller
+                arrays.update(t=np.asarray(sol.t), w=np.asarray(sol.w), y_ref=np.asarray(sol.y_ref))
+            for k in ("x", "y", "u"):
+                arrays[f"{name}.{k}"] = np.asarray(getattr(sol, k))
             if workers is not None:
-                t, y_ref = np.asarray(sol.t), np.asarray(sol.y_ref)
-                workers.submit(controller_figure_job(fig_dir, t, y_ref, name, np.asarray(sol.y)))
+                job = controller_figure_job(fig_dir, arrays["t"], arrays["y_ref"], name, arrays[f"{name}.y"])
+                workers.submit(job)
             print(
                 f"[avss run] {name:>12s}: status={mm['status']:<18s} J={_fmt(mm['J'])} "
                 f"rise={_fmt(mm['rise_time_s'])} s overshoot={_fmt(mm['overshoot_pct'])} % "
@@ -143,27 +147,17 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
         if passive:  # issue 17: comfort and road holding relative to the passive baseline
             from ..metrics import ratios_to_passive
 
-            base = results[passive[0]][1]
-            for name, (_, mm) in results.items():
+            base = results[passive[0]]
+            for mm in results.values():
                 ratio = ratios_to_passive({k: v for k, v in mm.items() if v is not None}, base)
                 ratio = {k: to_jsonable(v) for k, v in ratio.items()}
                 mm["ratio_to_passive"] = {"passive": passive[0], **ratio}
-        first = next(iter(results.values()))[0]
         write_toml(os.path.join(tmp, "config.toml"), cfg)
-        arrays = {
-            "t": np.asarray(first.t),
-            "w": np.asarray(first.w),
-            "y_ref": np.asarray(first.y_ref),
-        }
-        for name, (sol, _) in results.items():
-            arrays[f"{name}.x"] = np.asarray(sol.x)
-            arrays[f"{name}.y"] = np.asarray(sol.y)
-            arrays[f"{name}.u"] = np.asarray(sol.u)
         np.savez(os.path.join(tmp, "trajectories.npz"), **arrays)
         with open(os.path.join(tmp, "metrics.json"), "w") as f:
-            json.dump({n: m for n, (_, m) in results.items()}, f, indent=2)
+            json.dump(results, f, indent=2)
         with open(os.path.join(tmp, "table4.md"), "w") as f:
-            f.write(table4_markdown({n: m for n, (_, m) in results.items()}, cfg))
+            f.write(table4_markdown(results, cfg))
         figures = (
             fig_dir,
             arrays["t"],
