@@ -23,6 +23,7 @@ Choices made on purpose (see MODEL-NOTES):
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -55,9 +56,49 @@ def signed_sqrt(v: Array, eps: Array) -> Array:
     """`sgn(v) sqrt(|v|)` for eps = 0, else `v / (v^2 + eps^2)^(1/4)`."""
     s = v * v + eps * eps
     safe = jnp.where(s > 0, s, 1.0)
-    # sqrt(sqrt(.)) rather than `**0.25`: XLA lowers a real power to exp/log (several times
-    # the cost); the two agree to an ulp.
-    return jnp.where(s > 0, v / jnp.sqrt(jnp.sqrt(safe)), 0.0)
+    return jnp.where(s > 0, _over_quartic_root(v, safe), 0.0)
+
+
+def _reciprocal(w: Array) -> Array:
+    """`1 / w` for `w > 0`, computed so that XLA keeps the division.
+
+    XLA rewrites `a / sqrt(b)` to `a * rsqrt(b)`, and its CPU code for an f64 `rsqrt` is a
+    scalar call per element (`1 / sqrt`, the same bits) that LLVM cannot vectorise, so every
+    loop around it ran scalar (issue 15; without it, the batch loop's kernels use AVX2 where
+    the instruction set allows it, `AVSS_XLA_ISA=native`; under the default SSE4.2 cap LLVM
+    keeps f64 square roots scalar anyway). The inner `abs` (an identity for `w > 0`) hides the
+    `sqrt` from that rewrite, the outer one the `1 / w` from `(1 / a) / b -> 1 / (a b)`: the
+    result has the bits of the `rsqrt` form."""
+    return jnp.abs(1.0 / jnp.abs(w))
+
+
+def _differentiated_as(plain):
+    """Decorator: the function as written when only evaluated, `plain` (value and derivatives)
+    when differentiated (`jax.custom_jvp`). XLA compiles `plain` differently by context (under a
+    `jvp` the `sqrt` has more users and is not rewritten to `rsqrt`), so this keeps the bits of
+    `plain` in every context: forward kernels, gradients and Lie derivatives
+    (`tests/test_plant.py`)."""
+
+    def wrap(fast):
+        f = jax.custom_jvp(fast)
+        f.defjvp(lambda primals, tangents: jax.jvp(plain, primals, tangents))
+        return f
+
+    return wrap
+
+
+@_differentiated_as(lambda v, safe: v / jnp.sqrt(jnp.sqrt(safe)))
+def _over_quartic_root(v: Array, safe: Array) -> Array:
+    """`v / safe^(1/4)` for `safe > 0`, vectorisable (`_reciprocal`). sqrt(sqrt(.)) rather than
+    `**0.25`: XLA lowers a real power to exp/log (several times the cost); the two agree to an
+    ulp."""
+    return v * _reciprocal(jnp.sqrt(jnp.sqrt(safe)))
+
+
+@_differentiated_as(lambda r: 1.0 / jnp.sqrt(r))
+def _inverse_sqrt(r: Array) -> Array:
+    """`r^(-1/2)` for `r > 0`, vectorisable (`_reciprocal`)."""
+    return _reciprocal(jnp.sqrt(r))
 
 
 def smooth_sign(v: Array, eps: Array) -> Array:
@@ -78,7 +119,7 @@ def smooth_terms_derivatives(v: Array, eps: Array):
     pos = s > 0
     safe = jnp.where(pos, s, 1.0)
     r = jnp.sqrt(safe)
-    q = 1.0 / jnp.sqrt(r)  # s^(-1/4)
+    q = _inverse_sqrt(r)  # s^(-1/4)
     e2 = eps * eps
     abs_1 = jnp.where(pos, v / r, 0.0)
     abs_2 = jnp.where(pos, e2 / (safe * r), 0.0)

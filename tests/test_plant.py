@@ -135,3 +135,42 @@ def test_roads():
     assert ratio == pytest.approx(2.0, rel=1e-9)
     assert float(av.Step(0.02, 1.0)(1.5)) == 0.02
     assert float(av.Sine(0.01, 1.0)(0.25)) == pytest.approx(0.01)
+
+
+
+def test_vectorisable_roots_keep_the_bits_of_the_plain_form(monkeypatch):
+    """`signed_sqrt` and `smooth_terms_derivatives` are written so that XLA leaves no scalar
+    `rsqrt` call in their loops (issue 15); evaluated and differentiated (forward, reverse, second
+    order, inside the plant's vector field) they give the bits of the plain `v / sqrt(sqrt(.))`
+    and `1 / sqrt(.)` they replace, which the monkeypatch swaps back in."""
+    import avss_jax.plant as P
+
+    rng = np.random.default_rng(0)
+    v = jnp.asarray(np.concatenate([rng.normal(0, 1, 500) * 10.0 ** rng.integers(-8, 7, 500), [0.0, -0.0]]))
+    X = jnp.asarray(rng.normal(size=(256, 6)) * np.array([0.01, 0.01, 0.3, 0.5, 3e6, 5e-4]))
+    T = jnp.asarray(rng.normal(size=(256, 6)))
+
+    def outputs():
+        out = []
+        for eps in (0.0, 0.05):
+            p = av.PlantParams(eps_v=eps, eps_p=eps * 1e5)
+            terms = lambda x: jnp.stack(P.smooth_terms_derivatives(x, eps))  # noqa: E731
+            for f in (lambda x: P.signed_sqrt(x, eps), terms):
+                out += [jax.jit(f)(v), jax.jit(lambda x, f=f: jax.jvp(f, (x,), (jnp.ones_like(x),)))(v)]
+            out.append(jax.jit(jax.vmap(jax.grad(jax.grad(lambda x: P.signed_sqrt(x, eps)))))(v))
+            vf = lambda x, p=p: P.vector_field(0.3, x, (p, av.Bump(), 5e-4))  # noqa: E731
+            out.append(jax.jit(jax.vmap(vf))(X))
+            out.append(jax.jit(jax.vmap(lambda x, t: jax.jvp(vf, (x,), (t,))))(X, T))
+            nested = lambda x, t: jax.jvp(lambda y: jax.jvp(vf, (y,), (t,))[1], (x,), (t,))  # noqa: E731
+            out.append(jax.jit(jax.vmap(nested))(X, T))
+            out.append(jax.jit(jax.vmap(jax.grad(lambda x: jnp.sum(vf(x) ** 2))))(X))
+        return jax.tree.leaves(out)
+
+    new = outputs()
+    # what it is for: no scalar rsqrt call left in the compiled vector field
+    hlo = jax.jit(P.vector_field).lower(0.1, X[0], (av.PlantParams(), av.Bump(), 5e-4)).compile().as_text()
+    assert "rsqrt(" not in hlo and "sqrt(" in hlo
+    monkeypatch.setattr(P, "_over_quartic_root", lambda v, safe: v / jnp.sqrt(jnp.sqrt(safe)))
+    monkeypatch.setattr(P, "_inverse_sqrt", lambda r: 1.0 / jnp.sqrt(r))
+    for a, b in zip(new, outputs(), strict=True):
+        np.testing.assert_array_equal(a, b)
