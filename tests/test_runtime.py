@@ -63,7 +63,8 @@ def test_overrides_and_bad_value(tmp_path):
     args = ["run", "configs/open_loop.toml", "--out", str(tmp_path / "run"), "--set", "sim.t_final=0.05"]
     r = _avss(tmp_path, args, AVSS_HOST_DEVICES="3", AVSS_JAX_CACHE="0")
     assert r.returncode == 0, r.stderr
-    line = "on 3 cpu device(s) (from AVSS_HOST_DEVICES), instruction set SSE4_2; compilation cache off"
+    line = "on 3 cpu device(s) (from AVSS_HOST_DEVICES), instruction set SSE4_2 (same bits on any x86-64; "
+    line += "AVSS_XLA_ISA=native: faster batches, bits of this CPU); compilation cache off"
     assert line in r.stdout
     assert not (tmp_path / "cache" / "avss_jax").exists()
     r = _avss(tmp_path, args, AVSS_HOST_DEVICES="zero")
