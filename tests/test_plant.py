@@ -137,7 +137,6 @@ def test_roads():
     assert float(av.Sine(0.01, 1.0)(0.25)) == pytest.approx(0.01)
 
 
-
 def test_vectorisable_roots_keep_the_bits_of_the_plain_form(monkeypatch):
     """`signed_sqrt` and `smooth_terms_derivatives` are written so that XLA leaves no scalar
     `rsqrt` call in their loops (issue 15); evaluated and differentiated (forward, reverse, second
