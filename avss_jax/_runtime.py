@@ -176,7 +176,9 @@ def describe() -> str:
     c = f"compilation cache {cache} ({CACHE_ENV}=0 to switch off)" if cache else "compilation cache off"
     if STATE.get("cache_error"):
         c += f" ({STATE['cache_error']})"
-    isa = f", instruction set {STATE['isa']}" if kind == "cpu" and STATE.get("isa") else ""
-    if STATE.get("isa") == DEFAULT_ISA:
-        isa += f" (same bits on any x86-64; {ISA_ENV}=native: faster batches, bits of this CPU)"
+    isa = ""
+    if kind == "cpu" and STATE.get("isa"):
+        isa = f", instruction set {STATE['isa']}"
+        if STATE["isa"] == DEFAULT_ISA:
+            isa += f" (same bits on any x86-64; {ISA_ENV}=native: faster batches, bits of this CPU)"
     return f"jax {jax.__version__} on {n} {kind} device(s){how}{isa}; {c}"

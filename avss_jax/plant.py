@@ -77,11 +77,12 @@ def _differentiated_as(plain):
     when differentiated (`jax.custom_jvp`). XLA compiles `plain` differently by context (under a
     `jvp` the `sqrt` has more users and is not rewritten to `rsqrt`), so this keeps the bits of
     `plain` in every context: forward kernels, gradients and Lie derivatives
-    (`tests/test_plant.py`)."""
+    (`tests/test_plant.py`, which swaps `.plain` back in to compare)."""
 
     def wrap(fast):
         f = jax.custom_jvp(fast)
         f.defjvp(lambda primals, tangents: jax.jvp(plain, primals, tangents))
+        f.plain = plain
         return f
 
     return wrap

@@ -141,7 +141,7 @@ def test_vectorisable_roots_keep_the_bits_of_the_plain_form(monkeypatch):
     """`signed_sqrt` and `smooth_terms_derivatives` are written so that XLA leaves no scalar
     `rsqrt` call in their loops (issue 15); evaluated and differentiated (forward, reverse, second
     order, inside the plant's vector field) they give the bits of the plain `v / sqrt(sqrt(.))`
-    and `1 / sqrt(.)` they replace, which the monkeypatch swaps back in."""
+    and `1 / sqrt(.)` they replace (each helper's `.plain`, which the monkeypatch swaps back in)."""
     import avss_jax.plant as P
 
     rng = np.random.default_rng(0)
@@ -169,7 +169,7 @@ def test_vectorisable_roots_keep_the_bits_of_the_plain_form(monkeypatch):
     # what it is for: no scalar rsqrt call left in the compiled vector field
     hlo = jax.jit(P.vector_field).lower(0.1, X[0], (av.PlantParams(), av.Bump(), 5e-4)).compile().as_text()
     assert "rsqrt(" not in hlo and "sqrt(" in hlo
-    monkeypatch.setattr(P, "_over_quartic_root", lambda v, safe: v / jnp.sqrt(jnp.sqrt(safe)))
-    monkeypatch.setattr(P, "_inverse_sqrt", lambda r: 1.0 / jnp.sqrt(r))
+    monkeypatch.setattr(P, "_over_quartic_root", P._over_quartic_root.plain)
+    monkeypatch.setattr(P, "_inverse_sqrt", P._inverse_sqrt.plain)
     for a, b in zip(new, outputs(), strict=True):
         np.testing.assert_array_equal(a, b)
