@@ -3,6 +3,7 @@
 from . import _runtime
 
 _runtime.configure_isa()  # reproducible CPU arithmetic, before JAX starts (avss_jax/_runtime.py)
+_runtime.configure_loops()  # a closed loop's samples in one compiled function, not ~25 launches
 if _runtime.is_cli():  # the `avss` command: every core as a host device, before JAX starts
     _runtime.configure_devices()
 

@@ -1,5 +1,6 @@
-"""Process set-up (issues 11, 15): XLA's CPU instruction set, every core as a host device, and
-JAX's persistent compilation cache. Edge code, called by `avss_jax/__init__.py` and `cli.main`.
+"""Process set-up (issues 11, 15): XLA's CPU instruction set and small-loop compilation, every core
+as a host device, and JAX's persistent compilation cache. Edge code, called by
+`avss_jax/__init__.py` and `cli.main`.
 
 - **Instruction set (every process that imports avss_jax).** The closed loops through the
   eq (5) bump are chaotic (README, "Chaos"): a last-bit difference in the compiled arithmetic
@@ -16,6 +17,18 @@ JAX's persistent compilation cache. Edge code, called by `avss_jax/__init__.py` 
   19.7 s native and 20.5 s capped, compile included); an `--xla_cpu_max_isa` already in
   `XLA_FLAGS` wins. Not applied on other architectures (ARM results are their own).
 
+- **Small loops in one function (every process that imports avss_jax).** XLA's CPU runtime
+  launches each kernel of a `while` body once per iteration (~70-80 ns each, ~25 kernels per
+  sample of a closed loop), so a single 5000-sample trajectory cost ~10 ms of launches against
+  ~1 ms of arithmetic in a hand-written Numba loop. XLA compiles a `while` whose body accesses
+  fewer bytes per iteration than `xla_cpu_small_while_loop_byte_threshold` (default 1024) into
+  one function instead, with no launch per kernel; `configure_loops` raises that threshold to
+  `LOOP_BYTES` (1 MiB: one trajectory, an ensemble, a small sweep chunk; not a large batch,
+  whose kernels are long enough to pay their launch and which keeps the runtime's scheduling).
+  Measured (`benchmarks/bench_numba.py`): one PID trajectory 11.5 -> 2.5 ms, one FBL trajectory
+  22 -> 3.1 ms, every output bit the same (the arithmetic is unchanged; `avss run` of the paper,
+  open-loop and comfort configs byte-identical). A threshold already in `XLA_FLAGS` wins
+  (`--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024` restores XLA's).
 - **Host devices.** The XLA CPU backend is one device unless
   `--xla_force_host_platform_device_count` says otherwise, and the flag is read once, when the
   backend starts, which `import avss_jax` does (Module defaults are arrays). So when this process
@@ -42,6 +55,9 @@ ISA_ENV = "AVSS_XLA_ISA"
 ISA_FLAG = "--xla_cpu_max_isa"
 DEFAULT_ISA = "SSE4_2"
 ISAS = ("SSE4_2", "AVX", "AVX2", "AVX512", "AVX512_VNNI", "AVX512_BF16", "AMX", "AMX_FP16")
+LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+LOOP_BYTES = 1 << 20
+EXTRA_FLAG = "--xla_backend_extra_options"
 DEVICES_ENV = "AVSS_HOST_DEVICES"
 CACHE_ENV = "AVSS_JAX_CACHE"
 FLAG = "--xla_force_host_platform_device_count"
@@ -88,12 +104,32 @@ def configure_isa() -> None:
     if platform.machine().lower() not in ("x86_64", "amd64"):
         STATE["isa"] = f"native ({platform.machine()})"
         return
-    xb = sys.modules.get("jax._src.xla_bridge")
-    if xb is not None and xb.backends_are_initialized():
+    if _jax_running():
         STATE["isa"] = "native (JAX was already running: import avss_jax first)"
         return
     os.environ["XLA_FLAGS"] = f"{flags} {ISA_FLAG}={want.upper()}".strip()
     STATE["isa"] = want.upper()
+
+
+def _jax_running() -> bool:
+    xb = sys.modules.get("jax._src.xla_bridge")
+    return xb is not None and xb.backends_are_initialized()
+
+
+def configure_loops() -> None:
+    """Let XLA compile small `while` loops into one function (module docstring): adds
+    `LOOP_OPTION=LOOP_BYTES` to `--xla_backend_extra_options` in `XLA_FLAGS`, after any options
+    already there, unless `LOOP_OPTION` is already set or JAX already runs."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    if any(LOOP_OPTION in f for f in flags) or _jax_running():
+        return
+    opt = f"{LOOP_OPTION}={LOOP_BYTES}"
+    at = [i for i, f in enumerate(flags) if f.startswith(EXTRA_FLAG + "=")]
+    if at:
+        flags[at[-1]] += ("," if flags[at[-1]] != EXTRA_FLAG + "=" else "") + opt
+    else:
+        flags.append(f"{EXTRA_FLAG}={opt}")
+    os.environ["XLA_FLAGS"] = " ".join(flags)
 
 
 def configure_devices() -> None:

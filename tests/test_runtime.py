@@ -101,3 +101,39 @@ print(float(abs(fixed.y - adapt.y).max()), float(abs(fixed.y - heun.y).max()))
     assert r.returncode == 0, r.stderr
     e_adapt, e_heun = map(float, r.stdout.split())
     assert e_adapt < 1e-6 and e_heun < 1e-4, (e_adapt, e_heun)
+
+
+def test_small_loops_compile_into_one_function():
+    """`configure_loops` (avss_jax/_runtime.py): one trajectory's `while` is compiled as XLA's
+    small call (no kernel launch per operation per sample); a large batch is not; an
+    `--xla_backend_extra_options` the user gave keeps its options, and a threshold the user set
+    wins."""
+    code = """
+import os, sys
+import avss_jax as av, jax, jax.numpy as jnp
+print(os.environ["XLA_FLAGS"])
+p, ref, sim = av.PlantParams(), av.StepSequence(), av.Simulator(t_final=0.2)
+one = lambda ms: av.simulate(av.PlantParams(ms=ms), av.Bump(), av.PID(), ref, sim).y[-1]
+for B in (1, 4096):
+    print(B, "xla_cpu_small_call" in jax.jit(jax.vmap(one)).lower(jnp.full(B, 290.0)).compile().as_text())
+"""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_FLAGS", "AVSS_", "JAX_"))}
+
+    def run(flags):
+        r = subprocess.run(
+            [sys.executable, "-c", code],
+            cwd=ROOT,
+            env={**env, "XLA_FLAGS": flags},
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert r.returncode == 0, r.stderr
+        return r.stdout.splitlines()
+
+    opt = f"{_runtime.LOOP_OPTION}={_runtime.LOOP_BYTES}"
+    flags, one, batch = run("--xla_backend_extra_options=xla_cpu_disable_loop_unrolling")
+    assert f"--xla_backend_extra_options=xla_cpu_disable_loop_unrolling,{opt}" in flags.split()
+    assert (one, batch) == ("1 True", "4096 False")
+    flags, one, batch = run(f"--xla_backend_extra_options={_runtime.LOOP_OPTION}=1024")
+    assert opt not in flags and (one, batch) == ("1 False", "4096 False")
