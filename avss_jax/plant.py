@@ -103,9 +103,12 @@ def _inverse_sqrt(r: Array) -> Array:
 
 
 def smooth_sign(v: Array, eps: Array) -> Array:
-    """`sgn(v)` for eps = 0, else `tanh(v / eps)`."""
+    """`sgn(v)` for eps = 0, else `tanh(v / eps)`. A `lax.cond` on `eps > 0` rather than a
+    `where` of both: the exact plant (eps = 0) then skips the `tanh`, once per vector-field call
+    (one PID trajectory ~20 % faster, issue 15; the same bits). Under `vmap` over `eps` it is a
+    `select` of both, as the `where` was."""
     safe = jnp.where(eps > 0, eps, 1.0)
-    return jnp.where(eps > 0, jnp.tanh(v / safe), jnp.sign(v))
+    return jax.lax.cond(eps > 0, lambda: jnp.tanh(v / safe), lambda: jnp.sign(v))
 
 
 def smooth_terms_derivatives(v: Array, eps: Array):

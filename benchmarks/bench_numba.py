@@ -20,6 +20,12 @@ both sides see the same load.
   `batch_loop.batch_metrics` (the batch path) and `vmap(simulate)` (the sweep's path) against
   `pid_batch` / `fbl_batch`.
 
+Every parameter (plant, road, controller, reference) is an argument of the jitted function,
+traced as in `simulate_jit` and a sweep, never a constant that XLA could fold into the program
+(the Numba loops read theirs at run time too). Until issue 15's last session `loop_metrics` and
+the batch closed over them, which made them ~1.5-2x faster than a user's call (the exact
+plant's eps = 0 branches, the bump's constants folded away).
+
 **Equal J.** The PID loop is not chaotic at these settings: J agrees to ~1e-13 for one run and
 for every mass of the batch. The FBL loop under the bump is: in JAX alone, moving x0 by 1e-15 m
 moves J by ~5e-2 (measured here, `fbl_chaos_dJ`), so no second implementation can match it
@@ -39,7 +45,7 @@ from . import target
 _CHILD = r"""
 import dataclasses, json, os, statistics, sys, time
 import numpy as np
-import jax, jax.numpy as jnp
+import equinox as eqx, jax, jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import avss_jax as av
 from avss_jax.batch_loop import batch_axes, batch_metrics, loop_metrics
@@ -85,13 +91,16 @@ def pairs(fns, reps):
     stat = lambda v: {"median": statistics.median(v), "min": min(v), "max": max(v), "n": len(v)}
     return {k: stat(v) for k, v in ts.items()}
 
-lm = jax.jit(lambda c: loop_metrics(plant, road, c, ref, sim, st)["J"])
+# Every parameter an argument (traced, as in `simulate_jit` and a sweep), not a constant XLA
+# could fold into the program: the Numba loop reads them at run time too.
+lm = eqx.filter_jit(lambda p, rd, c, rf: loop_metrics(p, rd, c, rf, sim, st)["J"])
 for name, c in (("pid", pid), ("fbl", fbl)):
     t0 = time.perf_counter(); numba_one(name); comp = time.perf_counter() - t0
-    jax.block_until_ready(av.simulate_jit(plant, road, c, ref, sim)); jax.block_until_ready(lm(c))
+    jax.block_until_ready(av.simulate_jit(plant, road, c, ref, sim))
+    jax.block_until_ready(lm(plant, road, c, ref))
     t = pairs({
         "jax_simulate": lambda: jax.block_until_ready(av.simulate_jit(plant, road, c, ref, sim)),
-        "jax_loop_metrics": lambda: jax.block_until_ready(lm(c)),
+        "jax_loop_metrics": lambda: jax.block_until_ready(lm(plant, road, c, ref)),
         "numba": lambda: numba_one(name),
     }, reps1)
     Jj, sj = jax_J(c)
@@ -112,7 +121,7 @@ mesh = Mesh(np.array(jax.devices()), ("b",))
 ms = jax.device_put(jnp.linspace(250.0, 330.0, B), NamedSharding(mesh, P("b")))
 ms_np = np.asarray(ms)
 for name, c in (("pid", pid), ("fbl", fbl)):
-    def new(ms):
+    def new(ms, plant, road, c, ref):
         p = dataclasses.replace(plant, ms=ms)
         if name == "pid":
             cc, ca = c, None
@@ -121,31 +130,34 @@ for name, c in (("pid", pid), ("fbl", fbl)):
         pa = batch_axes(plant, lambda q: q.ms)
         m = batch_metrics(p, road, cc, ref, sim, st, axes=(pa, None, ca), batch=B)
         return m["J"], m["status"]
-    def old(ms):
+    def old(ms, plant, road, c, ref):
         def one(m1):
             p = dataclasses.replace(plant, ms=m1)
             cc = c if name == "pid" else dataclasses.replace(c, model=p.smoothed())
             s = av.simulate(p, road, cc, ref, sim)
             return jnp.mean(((s.y - s.y_ref) / 0.1) ** 2 + (s.u / p.u_max) ** 2), s.status
         return jax.vmap(one)(ms)
-    t0 = time.perf_counter(); fn = jax.jit(new).lower(ms).compile(); comp_new = time.perf_counter() - t0
-    fo = jax.jit(old).lower(ms).compile() if full_paths else None
+    args = (plant, road, c, ref)
+    t0 = time.perf_counter()
+    fn = eqx.filter_jit(new).lower(ms, *args).compile()
+    comp_new = time.perf_counter() - t0
+    fo = eqx.filter_jit(old).lower(ms, *args).compile() if full_paths else None
     if name == "pid":
         nb = lambda: N.pid_batch(P_, ms_np, R_(road), C_, r, Ts, 0.1, 0.1)
     else:
         nb = lambda: N.fbl_batch(P_, M_, ms_np, R_(road), K_, Ar, Ad, Bd, r, Ts, 0.1, 0.1)
     t0 = time.perf_counter(); Jn, sn = nb(); comp_nb = time.perf_counter() - t0
-    Jnew, snew = (np.asarray(a) for a in fn(ms))
-    Jold, sold = (np.asarray(a) for a in fo(ms)) if full_paths else (Jnew, snew)
-    fns = {"jax_batch_metrics": lambda: jax.block_until_ready(fn(ms)), "numba_prange": nb}
+    Jnew, snew = (np.asarray(a) for a in fn(ms, *args))
+    Jold, sold = (np.asarray(a) for a in fo(ms, *args)) if full_paths else (Jnew, snew)
+    fns = {"jax_batch_metrics": lambda: jax.block_until_ready(fn(ms, *args)), "numba_prange": nb}
     if full_paths:
-        fns["jax_vmap_simulate"] = lambda: jax.block_until_ready(fo(ms))
+        fns["jax_vmap_simulate"] = lambda: jax.block_until_ready(fo(ms, *args))
     t = pairs(fns, repsB)
     dJ = np.abs(Jnew - Jn)
     out[f"batch/{name}"] = {
         "time_s": t, "traj_per_s": {k: B / v["median"] for k, v in t.items()},
         "compile_s": {"jax_batch_metrics": comp_new, "numba_first_call": comp_nb},
-        "shards": len(jax.jit(new)(ms)[0].sharding.device_set),
+        "shards": len(fn(ms, *args)[0].sharding.device_set),
         "dJ_max": float(dJ.max()), "n_dJ_over_1e-8": int((dJ > 1e-8).sum()),
         "dJ_jax_paths_max": float(np.abs(Jnew - Jold).max()) if full_paths else None,
         "n_ok": [int((snew == 0).sum()), int((sn == 0).sum()), int((sold == 0).sum())],

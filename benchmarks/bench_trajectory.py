@@ -211,10 +211,11 @@ def run(quick: bool = True) -> dict:
         )
         n_sub = 1 if err1 <= 1e-5 else 2
         sim = av.Simulator(n_sub=n_sub)
-        f = eqx.filter_jit(lambda p, c, sim=sim: av.simulate(p, road, c, ref, sim))
-        compile_s = timed(lambda: jax.block_until_ready(f(plant, c)), 1)["median"]
-        t_jax = timed(lambda: jax.block_until_ready(f(plant, c)), 10 if quick else 30, warmup=1)
-        sol = f(plant, c)
+        # Every parameter traced (an argument), as in `simulate_jit`: none folded into the program.
+        f = eqx.filter_jit(lambda p, rd, c, rf, sim=sim: av.simulate(p, rd, c, rf, sim))
+        compile_s = timed(lambda: jax.block_until_ready(f(plant, road, c, ref)), 1)["median"]
+        t_jax = timed(lambda: jax.block_until_ready(f(plant, road, c, ref)), 10 if quick else 30, warmup=1)
+        sol = f(plant, road, c, ref)
         u_jax = np.asarray(sol.u)
         t_np = timed(
             lambda: _np_loop(_np_rk4, _make_np_ctrl(name, c, Ts), P, R, np_ref, n, Ts, n_sub=n_sub),
