@@ -109,10 +109,10 @@ def test_small_loops_compile_into_one_function():
     `--xla_backend_extra_options` the user gave keeps its options, and a threshold the user set
     wins."""
     code = """
-import os, sys
+import os
 import avss_jax as av, jax, jax.numpy as jnp
 print(os.environ["XLA_FLAGS"])
-p, ref, sim = av.PlantParams(), av.StepSequence(), av.Simulator(t_final=0.2)
+ref, sim = av.StepSequence(), av.Simulator(t_final=0.2)
 one = lambda ms: av.simulate(av.PlantParams(ms=ms), av.Bump(), av.PID(), ref, sim).y[-1]
 for B in (1, 4096):
     print(B, "xla_cpu_small_call" in jax.jit(jax.vmap(one)).lower(jnp.full(B, 290.0)).compile().as_text())
