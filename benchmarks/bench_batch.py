@@ -1,7 +1,8 @@
 """Workload b: trajectories per second of a vmapped batch, PID and FBL, 1 vs 2 host devices.
 
 Each trajectory is one sweep row: the 5 s closed loop under the eq (5) bump for its own sprung
-mass `ms` (traced, so every batch element differs), reduced to J (eq (17)) and the status.
+mass `ms` (traced, so every batch element differs), reduced to J (eq (17)) and the status;
+the plant, road, controller and reference are traced arguments too, as in a sweep.
 Each device count runs in its own subprocess with
 `XLA_FLAGS=--xla_force_host_platform_device_count=N`; the batch is laid out over a 1-d mesh with
 `NamedSharding` (the jitted vmap is then partitioned by batch, one shard per device). Compile time
@@ -19,7 +20,7 @@ from . import target
 
 _CHILD = r"""
 import json, sys, time
-import jax, jax.numpy as jnp, numpy as np
+import equinox as eqx, jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import avss_jax as av
 from benchmarks import peak_rss_mb, timed
@@ -32,21 +33,23 @@ shard = NamedSharding(mesh, P("b"))
 out = {"devices": len(jax.devices())}
 for name, sizes in plan.items():
     c = ctrls[name]
-    def one(ms):
-        p = dataclasses.replace(plant, ms=ms)
-        cc = c if name == "pid" else dataclasses.replace(c, model=p.smoothed())
-        s = av.simulate(p, road, cc, ref, sim)
-        J = jnp.mean(((s.y - s.y_ref) / 0.1) ** 2 + (s.u / p.u_max) ** 2)
-        return J, s.status
-    f = jax.jit(jax.vmap(one))
+    def batch(ms, plant, road, c, ref):  # every parameter traced, as in a sweep
+        def one(m):
+            p = dataclasses.replace(plant, ms=m)
+            cc = c if name == "pid" else dataclasses.replace(c, model=p.smoothed())
+            s = av.simulate(p, road, cc, ref, sim)
+            J = jnp.mean(((s.y - s.y_ref) / 0.1) ** 2 + (s.u / p.u_max) ** 2)
+            return J, s.status
+        return jax.vmap(one)(ms)
+    f, args = eqx.filter_jit(batch), (plant, road, c, ref)
     for B in sizes:
         ms = jnp.linspace(250.0, 330.0, B)
         if B % len(jax.devices()) == 0:
             ms = jax.device_put(ms, shard)
-        t0 = time.perf_counter(); comp = f.lower(ms).compile(); tc = time.perf_counter() - t0
+        t0 = time.perf_counter(); comp = f.lower(ms, *args).compile(); tc = time.perf_counter() - t0
         reps = 1 if B >= 16384 else (2 if B >= 4096 else 3)
-        st = timed(lambda: jax.block_until_ready(comp(ms)), reps, warmup=1)
-        J, status = comp(ms)
+        st = timed(lambda: jax.block_until_ready(comp(ms, *args)), reps, warmup=1)
+        J, status = comp(ms, *args)
         out[f"{name}/{B}"] = {"compile_s": tc, "time_s": st, "traj_per_s": B / st["median"],
                               "n_ok": int(np.sum(np.asarray(status) == 0)),
                               "peak_rss_mb": peak_rss_mb()}
