@@ -103,7 +103,7 @@ print(float(abs(fixed.y - adapt.y).max()), float(abs(fixed.y - heun.y).max()))
     assert e_adapt < 1e-6 and e_heun < 1e-4, (e_adapt, e_heun)
 
 
-def test_small_loops_compile_into_one_function():
+def test_small_loops_compile_into_one_function(tmp_path):
     """`configure_loops` (avss_jax/_runtime.py): one trajectory's `while` is compiled as XLA's
     small call (no kernel launch per operation per sample); a large batch is not; an
     `--xla_backend_extra_options` the user gave keeps its options, and a threshold the user set
@@ -117,13 +117,12 @@ one = lambda ms: av.simulate(av.PlantParams(ms=ms), av.Bump(), av.PID(), ref, si
 for B in (1, 4096):
     print(B, "xla_cpu_small_call" in jax.jit(jax.vmap(one)).lower(jnp.full(B, 290.0)).compile().as_text())
 """
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_FLAGS", "AVSS_", "JAX_"))}
 
     def run(flags):
         r = subprocess.run(
             [sys.executable, "-c", code],
             cwd=ROOT,
-            env={**env, "XLA_FLAGS": flags},
+            env=_env(tmp_path, XLA_FLAGS=flags),
             capture_output=True,
             text=True,
             timeout=600,
