@@ -43,7 +43,7 @@ from .metrics import MetricSettings
 from .params import ParameterError, PlantParams
 from .reference import StepSequence
 from .roads import AbstractRoad, Bump, Flat, ISO8608Road, Sine, Step
-from .schema import ConfigError, construct, keys_of, read
+from .schema import ConfigError, construct, esc, keys_of, read, show
 from .simulate import Simulator
 
 __all__ = ["ConfigError", "Scenario", "resolve", "resolve_build", "build", "apply_set", "absolutize_paths"]
@@ -89,20 +89,20 @@ def key_class(cfg: dict, key: str):
     parts = key.split(".")
     if parts[0] == "controllers":
         if len(parts) != 3:
-            raise ConfigError(f"{key}: expected controllers.NAME.key")
+            raise ConfigError(f"{esc(key)}: expected controllers.NAME.key")
         kinds = {c["name"]: c["kind"] for c in cfg["controllers"]}
         if parts[1] not in kinds:
-            raise ConfigError(f"{key}: no controller named {parts[1]!r}")
+            raise ConfigError(f"{esc(key)}: no controller named {parts[1]!r}")
         return CONTROLLERS[kinds[parts[1]]], parts[2]
     if len(parts) != 2:
-        raise ConfigError(f"{key}: expected section.key")
+        raise ConfigError(f"{esc(key)}: expected section.key")
     sec, name = parts
     if sec == "road":
         return ROADS[cfg["road"]["kind"]], name
     if sec == "reference":
         return REFERENCES[cfg["reference"]["kind"]], name
     if sec not in SECTIONS:
-        raise ConfigError(f"{sec}: unknown section (known: {', '.join(SECTION_NAMES)})")
+        raise ConfigError(f"{esc(sec)}: unknown section (known: {', '.join(SECTION_NAMES)})")
     return SECTIONS[sec], name
 
 
@@ -149,7 +149,7 @@ def _path_keys(raw: dict):
     """`(table, key)` for every "path" key given in a raw config."""
     ctrls = raw.get("controllers")
     for c in ctrls if isinstance(ctrls, list) else []:
-        if isinstance(c, dict) and c.get("kind") in CONTROLLERS:
+        if isinstance(c, dict) and _is_kind(c.get("kind"), CONTROLLERS):
             for k, key in keys_of(CONTROLLERS[c["kind"]]).items():
                 if key.kind == "path":
                     yield c, k
@@ -170,14 +170,31 @@ def absolutize_paths(raw: dict, base: str) -> dict:
     return raw
 
 
+def _is_kind(kind: Any, registry: dict) -> bool:
+    """`kind` names an entry of `registry`: a string first (a list or a table from TOML is not
+    hashable, so it is checked before any lookup)."""
+    return isinstance(kind, str) and kind in registry
+
+
 def _kind_table(section: str, given: Any, registry: dict, default: str) -> dict:
     if not isinstance(given, dict):
-        raise ConfigError(f"{section}: expected a table, got {given!r}")
+        raise ConfigError(f"{section}: expected a table, got {show(given)}")
     given = dict(given)
     kind = given.pop("kind", default)
-    if kind not in registry:
-        raise ConfigError(f"{section}.kind: must be one of {', '.join(registry)}, got {kind!r}")
+    if not _is_kind(kind, registry):
+        raise ConfigError(f"{section}.kind: must be one of {', '.join(registry)}, got {show(kind)}")
     return {"kind": kind, **read(registry[kind], given, section)}
+
+
+# A controller's name becomes file names (`figures/travel_NAME.png`, the longest): with it, they
+# fit the 255-byte limit on a file name of every common filesystem.
+NAME_BYTES = 255 - len("travel_.png")
+
+
+def _short(value: Any, n: int = 40) -> str:
+    """`show(value)`, a long one cut to its first `n` characters."""
+    text = show(value)
+    return text if len(text) <= n + 3 else text[:n] + "..."
 
 
 def resolve(raw: dict[str, Any], load=None) -> dict[str, Any]:
@@ -194,7 +211,7 @@ def resolve_build(raw: dict[str, Any], load=None) -> tuple[dict[str, Any], Scena
         raise ConfigError("config: expected a table")
     for k in raw:
         if k not in SECTION_NAMES:
-            raise ConfigError(f"{k}: unknown section (known: {', '.join(SECTION_NAMES)})")
+            raise ConfigError(f"{esc(k)}: unknown section (known: {', '.join(SECTION_NAMES)})")
     cfg: dict[str, Any] = {}
     for sec in ("plant", "model", "reference", "sim", "metrics", "ensemble"):
         if sec == "reference":
@@ -214,13 +231,18 @@ def resolve_build(raw: dict[str, Any], load=None) -> tuple[dict[str, Any], Scena
         name = c.pop("name", None)
         kind = c.pop("kind", None)
         if not isinstance(name, str) or not name.isidentifier():
-            raise ConfigError(f"controllers[{i}].name: expected an identifier, got {name!r}")
+            raise ConfigError(f"controllers[{i}].name: expected an identifier, got {_short(name)}")
+        if len(name.encode()) > NAME_BYTES:
+            raise ConfigError(
+                f"controllers[{i}].name: at most {NAME_BYTES} bytes (it names the file "
+                f"figures/travel_NAME.png), got {len(name.encode())}: {_short(name)}"
+            )
         if name in names:
             raise ConfigError(f"controllers.{name}: duplicate controller name")
         names.add(name)
-        if kind not in CONTROLLERS:
+        if not _is_kind(kind, CONTROLLERS):
             raise ConfigError(
-                f"controllers.{name}.kind: must be one of {', '.join(CONTROLLERS)}, got {kind!r}"
+                f"controllers.{name}.kind: must be one of {', '.join(CONTROLLERS)}, got {show(kind)}"
             )
         cfg["controllers"].append(
             {"name": name, "kind": kind, **read(CONTROLLERS[kind], c, f"controllers.{name}")}
@@ -310,22 +332,38 @@ def apply_set(raw: dict, assignment: str, parse_value) -> dict:
     `parse_value` turns the text after `=` into a value (the CLI parses it as TOML).
     """
     if "=" not in assignment:
-        raise ConfigError(f"--set {assignment}: expected section.key=value")
+        raise ConfigError(f"--set {esc(assignment)}: expected section.key=value")
     path, text = assignment.split("=", 1)
-    parts = path.strip().split(".")
-    value = parse_value(text.strip())
+    path = path.strip()
+    parts = path.split(".")
+    where = f"--set {esc(path)}"
+    try:
+        value = parse_value(text.strip())
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
     raw = copy.deepcopy(raw)
     if parts[0] == "controllers":
         if len(parts) != 3:
-            raise ConfigError(f"--set {path}: expected controllers.NAME.key")
-        for c in raw.get("controllers", []):
+            raise ConfigError(f"{where}: expected controllers.NAME.key")
+        ctrls = raw.get("controllers", [])
+        if not isinstance(ctrls, list):
+            raise ConfigError(
+                f"{where}: controllers is not an array of tables [[controllers]] "
+                f"(the config has controllers = {_short(ctrls)})"
+            )
+        for i, c in enumerate(ctrls):
+            if not isinstance(c, dict):
+                raise ConfigError(f"{where}: controllers[{i}] is not a table (got {_short(c)})")
             if c.get("name") == parts[1]:
                 c[parts[2]] = value
                 return raw
-        raise ConfigError(f"--set {path}: no controller named {parts[1]!r}")
+        raise ConfigError(f"{where}: no controller named {parts[1]!r}")
     if len(parts) != 2:
-        raise ConfigError(f"--set {path}: expected section.key")
+        raise ConfigError(f"{where}: expected section.key")
     if parts[0] not in SECTION_NAMES:
-        raise ConfigError(f"{parts[0]}: unknown section (known: {', '.join(SECTION_NAMES)})")
-    raw.setdefault(parts[0], {})[parts[1]] = value
+        raise ConfigError(f"{esc(parts[0])}: unknown section (known: {', '.join(SECTION_NAMES)})")
+    table = raw.setdefault(parts[0], {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: {parts[0]} is not a table (the config has {parts[0]} = {_short(table)})")
+    table[parts[1]] = value
     return raw

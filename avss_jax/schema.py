@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import types
 import typing
 from typing import Annotated, Any
@@ -33,11 +34,42 @@ import jaxtyping
 
 from .params import ParameterError
 
-__all__ = ["ConfigError", "ConfigPath", "Poles", "Key", "keys_of", "check_value", "read", "construct"]
+__all__ = [
+    "ConfigError",
+    "ConfigPath",
+    "Poles",
+    "Key",
+    "keys_of",
+    "check_value",
+    "read",
+    "construct",
+    "esc",
+    "show",
+]
 
 
 class ConfigError(ValueError):
     """An invalid config. The message names the key."""
+
+
+def esc(text) -> str:
+    """`text` (a key, a path, a message) with every non-printable character (newline, tab, other
+    control characters, line separators, surrogates) escaped as `repr` writes it (`\\n`,
+    `\\x1b`, `\\u2028`): a message built from it stays on one line. Printable text, backslashes
+    included, is unchanged, so escaping twice changes nothing."""
+    text = str(text)
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+def show(value) -> str:
+    """`repr(value)` for a message; an integer too long for Python to print (over 4300 digits,
+    which TOML writes in hexadecimal) is named by its size instead."""
+    try:
+        return repr(value)
+    except ValueError:
+        return f"{type(value).__name__} holding an integer too long to print"
 
 
 # Field annotations that name a config type beyond the plain Python ones.
@@ -45,6 +77,7 @@ ConfigPath = Annotated[str, "path"]
 Poles = Annotated[tuple, "poles"]
 
 _INT_RANGE = 2**63 - 1  # integers are int64 inside JAX
+_FLOAT_MAX = sys.float_info.max  # an integer beyond it has no float (`float()` overflows)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,33 +142,35 @@ def check_value(key: str, kind, value):
     """`value` checked against a config type; raises `ConfigError` naming `key`."""
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {type(value).__name__} {value!r}")
+            raise ConfigError(f"{key}: expected a number, got {type(value).__name__} {show(value)}")
+        if isinstance(value, int) and not -_FLOAT_MAX <= value <= _FLOAT_MAX:  # exact, no float
+            raise ConfigError(f"{key}: number out of range (|value| <= {_FLOAT_MAX:.4g}), got {_big(value)}")
         if not math.isfinite(value):
             raise ConfigError(f"{key}: must be finite, got {value!r}")
         return float(value)
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {type(value).__name__} {value!r}")
+            raise ConfigError(f"{key}: expected an integer, got {type(value).__name__} {show(value)}")
         if abs(value) > _INT_RANGE:
-            raise ConfigError(f"{key}: integer out of range (|value| < 2^63), got {value}")
+            raise ConfigError(f"{key}: integer out of range (|value| < 2^63), got {_big(value)}")
         return value
     if kind is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{key}: expected true or false, got {show(value)}")
         return value
     if kind is str or kind == "path":
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {type(value).__name__} {value!r}")
+            raise ConfigError(f"{key}: expected a string, got {type(value).__name__} {show(value)}")
         if kind == "path" and not value.strip():
             raise ConfigError(f"{key}: expected a file path, got an empty string")
         return value
     if kind == "floats":
         if not isinstance(value, list):
-            raise ConfigError(f"{key}: expected a list of numbers, got {value!r}")
+            raise ConfigError(f"{key}: expected a list of numbers, got {show(value)}")
         return [check_value(f"{key}[{i}]", float, v) for i, v in enumerate(value)]
     if kind == "strs":
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise ConfigError(f"{key}: expected a list of strings, got {value!r}")
+            raise ConfigError(f"{key}: expected a list of strings, got {show(value)}")
         return list(value)
     if isinstance(kind, type):
         return read(kind, value, key)
@@ -146,7 +181,7 @@ def check_value(key: str, kind, value):
         for i, p in enumerate(value):
             if isinstance(p, list):
                 if len(p) != 2:
-                    raise ConfigError(f"{key}[{i}]: a complex pole is [re, im], got {p!r}")
+                    raise ConfigError(f"{key}[{i}]: a complex pole is [re, im], got {show(p)}")
                 out.append([check_value(f"{key}[{i}]", float, v) for v in p])
             else:
                 out.append(check_value(f"{key}[{i}]", float, p))
@@ -159,18 +194,26 @@ def read(cls, given: Any, where: str, *, optional: bool = False) -> dict:
     `None` default stays out). `optional = True` makes every key default to absent (the
     `[model]` overrides of `PlantParams`). Raises `ConfigError` naming `where.key`."""
     if not isinstance(given, dict):
-        raise ConfigError(f"{where}: expected a table, got {given!r}")
+        raise ConfigError(f"{where}: expected a table, got {show(given)}")
     keys = keys_of(cls)
     out = {}
     for k, v in given.items():
         if k not in keys:
-            raise ConfigError(f"{where}.{k}: unknown key (known: {', '.join(sorted(keys))})")
+            raise ConfigError(f"{where}.{esc(k)}: unknown key (known: {', '.join(sorted(keys))})")
         out[k] = check_value(f"{where}.{k}", keys[k].kind, v)
     if not optional:
         for k, key in keys.items():
             if k not in out and key.default is not None:
                 out[k] = _copy(key.default)
     return out
+
+
+def _big(value: int) -> str:
+    """An integer for a message: whole below 2^96 (29 digits), else by its size."""
+    if value.bit_length() <= 96:
+        return str(value)
+    sign = "-" if value < 0 else ""
+    return f"an integer of about {sign}10^{int(value.bit_length() * math.log10(2))}"
 
 
 def _copy(v):

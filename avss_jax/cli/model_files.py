@@ -11,10 +11,11 @@ scenario again reads each file once.
 
 from __future__ import annotations
 
+import errno
 import math
-from pathlib import Path
+import os
 
-from ..schema import ConfigError
+from ..schema import ConfigError, esc
 
 _CACHE: dict = {}
 
@@ -29,8 +30,14 @@ def load(kind: str, key: str, path: str):
         from ..model_io import read_model as read
 
     eqx_path, json_path = model_paths(path)
+    for p in (path, eqx_path, json_path):
+        try:
+            os.stat(p)
+        except OSError as e:  # a missing file is the reader's to report
+            if e.errno == errno.ELOOP:
+                raise ConfigError(f"{key}: {esc(p)}: a loop of symbolic links") from None
     try:
-        stamp = (kind, str(Path(path).resolve()), eqx_path.stat().st_mtime_ns, json_path.stat().st_mtime_ns)
+        stamp = (kind, os.path.realpath(path), eqx_path.stat().st_mtime_ns, json_path.stat().st_mtime_ns)
     except OSError:
         stamp = None
     if stamp is not None and stamp in _CACHE:
@@ -38,14 +45,16 @@ def load(kind: str, key: str, path: str):
     try:
         model = read(path)
     except ModelFileError as e:
-        raise ConfigError(f"{key}: {e}") from None
+        raise ConfigError(f"{key}: {esc(e)}") from None
+    except OSError as e:  # e.g. a folder where the file should be, or no permission to read
+        raise ConfigError(f"{key}: {esc(e.filename or path)}: cannot read ({esc(e.strerror or e)})") from None
     if kind == "lie":
         out = (model, None)
     else:
         model, sidecar = model  # the sidecar `read_model` has parsed and verified
         Ts_model = sidecar_Ts_model(sidecar.get("config", {}))
         if isinstance(Ts_model, str):
-            raise ConfigError(f"{key}: {json_path}: {Ts_model}")
+            raise ConfigError(f"{key}: {esc(json_path)}: {Ts_model}")
         out = (model, Ts_model)
     if stamp is not None:
         _CACHE[stamp] = out
