@@ -33,7 +33,7 @@ from typing import Any
 from .controllers import AbstractController, OpenLoop, Passive
 from .controllers._base import AbstractControllerConfig, BuildContext
 from .controllers.fbl import FBLConfig
-from .controllers.fbl_sky import SkyFBLConfig
+from .controllers.fbl_sky import SkyFBLConfig, TwoDOFFBLConfig
 from .controllers.nnfbl import NNFBLConfig
 from .controllers.nnfbl_continuous import NNFBLContinuousConfig
 from .controllers.npc import NPCConfig
@@ -64,6 +64,7 @@ CONTROLLERS = {
     "pid": PID,
     "fbl": FBLConfig,
     "fbl_sky": SkyFBLConfig,  # issue 17: FBL of travel minus `sky` x the centre-of-mass velocity
+    "fbl_2dof": TwoDOFFBLConfig,  # the same, damping the road's bounce and not the reference's
     "nnfbl": NNFBLConfig,
     "npc": NPCConfig,
     "nnfbl_continuous": NNFBLContinuousConfig,

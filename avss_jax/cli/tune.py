@@ -60,7 +60,7 @@ def resolve_tune(cfg: dict) -> dict:
         values = read(cls, given, "tune")
         construct(cls, "tune", **copy.deepcopy(values))  # its __check_init__ validates
         t.update(values)
-    fbls = [c for c in cfg["controllers"] if c["kind"] in ("fbl", "fbl_sky")]
+    fbls = [c for c in cfg["controllers"] if c["kind"] in ("fbl", "fbl_sky", "fbl_2dof")]
     if "controller" not in t:
         if len(fbls) != 1:
             raise ConfigError("tune.controller: name the fbl controller to tune")
@@ -68,7 +68,7 @@ def resolve_tune(cfg: dict) -> dict:
     if t["controller"] not in [c["name"] for c in fbls]:
         raise ConfigError(f"tune.controller: no fbl controller named {t['controller']!r}")
     kind = next(c for c in fbls if c["name"] == t["controller"])
-    if t["sky"] and kind["kind"] != "fbl_sky":
+    if t["sky"] and kind["kind"] not in ("fbl_sky", "fbl_2dof"):
         raise ConfigError(f"tune.sky: tunes a fbl_sky controller's sky gain; {t['controller']!r} is fbl")
     if t["sky"] and not kind["sky"] > 0:
         raise ConfigError(

@@ -13,9 +13,35 @@ travel (eq (23)): the same four poles, prefilter and guards as `FBL`. With `h` h
 zero dynamics become `(ms + mu) x1'' + kt sky ms/(ms + mu) x1' + kt x1 = kt (w - r)` (linearised):
 a damped bounce with `zeta = kt sky ms / (2 (ms + mu) sqrt(kt (ms + mu)))`, 0.3 at `sky` =
 0.0285 s (Table 1). The price: the travel follows `r + sky v_cm` instead of `r`.
+
+**Two degrees of freedom (`two_dof`, config kind `fbl_2dof`).** A travel step moves the car's
+centre of mass too (the static tyre deflection changes by `ms/(ms + mu)` of the step), and with a
+0.1 s rise against a bounce period of ~0.26 s no step that stays under 5 % overshoot can do that
+without setting the car bouncing. The law above damps that step-induced bounce through the
+travel, so the travel overshoots. The two-degree-of-freedom law separates the bounce that the
+reference causes from the bounce that the road causes, with a model of the former inside the
+controller: the design model's centre of mass driven by a travel `y_in`, `(ms + mu) z*'' = -kt
+(z* + ms/(ms + mu) y_in)` (the exact zero dynamics of the travel output: the tyre is linear), with
+velocity `v*`. The output is `h = y - sky (v_cm - v*)`, and it tracks
+
+    y* = r_f + sky_ref v*,
+
+the prefiltered reference plus a light damping (`sky_ref`, s) of the reference's own bounce,
+small enough to stay inside the overshoot requirement. Linearised, the travel follows `y*` while
+the road-induced bounce `v_cm - v*` is damped with the gain `sky` (the `zeta` formula above).
+
+The model is driven by `y_in = y* + kappa (y_hat - y*)`, where `y_hat = y - sky (v_cm - v*)` is
+the output the plant achieved and `kappa = tanh((r_f' / aw_rate)^2)`. While the reference moves
+(a step's rise, where the 1 mm valve saturates), the tracking error that the saturation causes
+is taken into the reference's bounce (anti-windup) instead of being damped back through the
+travel, where it would become overshoot. While the reference is still, `kappa` is 0, and every
+road-induced bounce, saturated or not, is damped by `sky`.
 """
 
+
 from __future__ import annotations
+
+from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -53,8 +79,10 @@ def sky_lie_derivatives(x, model: PlantParams, sky, w=0.0):
 
 
 class SkyFBL(AbstractController):
-    """Exact FBL of `h = y - sky v_cm` (config kind `fbl_sky`; module docstring). Fields, guards
-    and `soft` as `FBL` (eqs (38), (41); MODEL-NOTES 5), plus `sky` (s, >= 0; 0 is `FBL`)."""
+    """Exact FBL of `h = y - sky v_cm` (config kind `fbl_sky`), or with `two_dof` of `h = y - sky
+    (v_cm - v*)` tracking `r_f + sky_ref v*` (config kind `fbl_2dof`; module docstring). Fields,
+    guards and `soft` as `FBL` (eqs (38), (41); MODEL-NOTES 5), plus `sky` (s, >= 0; 0 is `FBL`)
+    and, for `two_dof`, `sky_ref` (s, >= 0) and `aw_rate` (m/s, > 0)."""
 
     model: PlantParams
     poles_re: Float[Array, " 4"]
@@ -63,30 +91,66 @@ class SkyFBL(AbstractController):
     g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
     u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
     sky: Float[Array, ""] = eqx.field(converter=_f, default=0.0285)
+    sky_ref: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
+    aw_rate: Float[Array, ""] = eqx.field(converter=_f, default=0.05)
     saturate: bool = eqx.field(static=True, default=True)
     feedforward_w: bool = eqx.field(static=True, default=False)
     soft: bool = eqx.field(static=True, default=False)
+    two_dof: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
-        check_nonnegative(self, ("g_floor", "sky"))
-        check_positive(self, ("u_max",))
+        check_nonnegative(self, ("g_floor", "sky", "sky_ref"))
+        check_positive(self, ("u_max", "aw_rate"))
 
     def init(self, plant, Ts):
         A, B, Ad, Bd = self.prefilter.matrices(Ts)
         _, g0 = sky_lie_derivatives(jnp.zeros(6), self.model, self.sky)
         z = jnp.zeros(())
-        return {"z": jnp.zeros(4), "Ad": Ad, "Bd": Bd, "A": A, "B": B, "g0": g0, "n_floor": z, "n_sat": z}
+        state = {"z": jnp.zeros(4), "Ad": Ad, "Bd": Bd, "A": A, "B": B, "g0": g0, "n_floor": z, "n_sat": z}
+        if self.two_dof:
+            # the bounce model's `[z* + q y_in, v*]` over one sample with `y_in` held: a rotation
+            m = self.model
+            om = jnp.sqrt(m.kt / (m.ms + m.mu))
+            c, s = jnp.cos(om * Ts), jnp.sin(om * Ts)
+            state["R"] = jnp.stack([jnp.stack([c, s / om]), jnp.stack([-om * s, c])])
+            state["bounce"] = jnp.zeros(2)
+        return state
+
+    def two_dof_reference(self, state, rd, x):
+        """The two-degree-of-freedom law's reference for `h` and its 4 derivatives, from the
+        prefilter's `rd` and the bounce model (module docstring), and the model's next state
+        `[z*, v*]`."""
+        m = self.model
+        M = m.ms + m.mu
+        k, q = m.kt / M, m.ms / M
+        zs, vs = state["bounce"][0], state["bounce"][1]
+        c, cr = self.sky, self.sky_ref
+        y_star = rd[0] + cr * vs
+        y_hat = travel(x) - c * ((m.ms * x[2] + m.mu * x[3]) / M - vs)
+        kappa = jnp.tanh((rd[1] / self.aw_rate) ** 2)
+        y_in = y_star + kappa * (y_hat - y_star)
+        # v*' .. v*'''', with the derivatives of y_in taken as those of y*
+        a1 = -k * (zs + q * y_in)
+        a2 = -k * (vs + q * (rd[1] + cr * a1))
+        a3 = -k * (a1 + q * (rd[2] + cr * a2))
+        a4 = -k * (a2 + q * (rd[3] + cr * a3))
+        r_h = rd + (cr - c) * jnp.stack([vs, a1, a2, a3, a4])
+        e = state["R"] @ jnp.stack([zs + q * y_in, vs])
+        return r_h, jnp.stack([e[0] - q * y_in, e[1]])
 
     def step(self, state, t, measurement, reference):
         rd = self.prefilter.derivatives(state["z"], reference, state["A"], state["B"])
         z_next = state["Ad"] @ state["z"] + state["Bd"] * reference
         w = measurement.w if self.feedforward_w else 0.0
         L, g = sky_lie_derivatives(measurement.x, self.model, self.sky, w)
+        new = dict(state, z=z_next)
+        if self.two_dof:
+            rd, new["bounce"] = self.two_dof_reference(state, rd, measurement.x)
         a = char_poly(self.poles_re + 1j * self.poles_im)
         u, floored, sat = linearising_input(
             L[:4], L[4], g, rd, a, state["g0"], self.g_floor, self.u_max, self.saturate, self.soft
         )
-        new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
+        new.update(n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
         return u, new
 
     def counters(self, state):
@@ -100,3 +164,18 @@ class SkyFBLConfig(AbstractFBLConfig):
 
     def build(self, ctx: BuildContext) -> SkyFBL:
         return SkyFBL(**self._fields(ctx), sky=self.sky)
+
+
+class TwoDOFFBLConfig(SkyFBLConfig):
+    """Config kind `fbl_2dof`: the keys of `fbl_sky` plus `sky_ref` (s) and `aw_rate` (m/s), the
+    two-degree-of-freedom law of the module docstring."""
+
+    SWEEP_PATHS: ClassVar[dict[str, str]] = {"prefilter_pole": "prefilter.pole"}
+
+    sky_ref: float = SkyFBL.sky_ref
+    aw_rate: float = SkyFBL.aw_rate
+
+    def build(self, ctx: BuildContext) -> SkyFBL:
+        f = dict(self._fields(ctx), sky=self.sky, sky_ref=self.sky_ref, aw_rate=self.aw_rate)
+        return SkyFBL(**f, two_dof=True)
+
