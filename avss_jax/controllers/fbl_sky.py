@@ -38,7 +38,6 @@ travel, where it would become overshoot. While the reference is still, `kappa` i
 road-induced bounce, saturated or not, is damped by `sky`.
 """
 
-
 from __future__ import annotations
 
 from typing import ClassVar
@@ -178,4 +177,3 @@ class TwoDOFFBLConfig(SkyFBLConfig):
     def build(self, ctx: BuildContext) -> SkyFBL:
         f = dict(self._fields(ctx), sky=self.sky, sky_ref=self.sky_ref, aw_rate=self.aw_rate)
         return SkyFBL(**f, two_dof=True)
-
