@@ -1,17 +1,20 @@
 """The `avss` command line. Edge code: parses arguments, reads and writes files, draws figures.
 
 Every user error (bad config, missing or corrupt file, unusable `--out`, bad arguments) is one
-line on stderr and exit code 2, with no traceback and no output folder left behind. SIGINT exits
+line on stderr and exit code 2, with no traceback and no output folder left behind (keys and
+paths in it have their control characters escaped, `avss_jax.schema.esc`). SIGINT exits
 130 ("avss: interrupted"), SIGTERM and SIGHUP 128 + the signal number ("avss: terminated"), and
 the temporary folder is removed on every exit that Python sees.
 
 Output folders (`AtomicDir`): everything is written into `.avss-tmp-PID-XXXX/` beside `--out`,
-which becomes `--out` only when complete. A folder written by avss carries a `.avss` marker file;
-`avss run`, `identify` and `tune` refuse an `--out` that is a file, lies under a file, is not
-writable, is empty, or is a non-empty folder without that marker, before any work (`check_out`),
-and replace a marked folder as a whole (the old one is removed after the new one is complete). A
-`.avss-tmp-PID-*` folder whose process is dead (a SIGKILL) is removed by the next run into the
-same parent.
+which becomes `--out` only when complete. A folder written by avss carries a `.avss` marker: a
+regular file holding what avss wrote in it (its name and version and a random run id;
+`has_marker` checks the content). `avss run`, `identify` and `tune` refuse an `--out` that is a
+file, lies under a file, is not writable, is empty, has a component longer than a file name, is
+named `.avss-tmp-*`, or is a non-empty folder without that marker, before any work
+(`check_out`), and replace a marked folder as a whole (the old one is removed after the new one
+is complete). A `.avss-tmp-PID-*` folder whose process is dead (a SIGKILL) and which holds the
+marker is removed by the next run into the same parent; any other `.avss-tmp-*` is left alone.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import sys
 import tempfile as tempfile  # noqa: F401  (the tests patch cli.tempfile.mkdtemp)
 import threading
 
-from ..schema import ConfigError
+from ..schema import ConfigError, esc
 from . import identify, run, sweep, tune
 from .common import AtomicDir as AtomicDir
 from .common import Terminated as Terminated
@@ -121,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             _quick_exit(rc)
         return rc
     except (ConfigError, UserError) as e:
-        print(f"avss: error: {e}", file=sys.stderr)
+        print(f"avss: error: {esc(e)}", file=sys.stderr)  # one line, whatever the message holds
         return 2
     except KeyboardInterrupt:
         print("avss: interrupted", file=sys.stderr)
@@ -130,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"avss: terminated ({signal.Signals(e.args[0]).name})", file=sys.stderr)
         return 128 + e.args[0]
     except OSError as e:  # e.g. the disk filled up while writing: one line, not a traceback
-        print(f"avss: error: {e}", file=sys.stderr)
+        print(f"avss: error: {esc(e)}", file=sys.stderr)
         return 1
     finally:
         for s, h in handlers.items():

@@ -9,14 +9,17 @@ import os
 import re
 import shutil
 import signal
+import stat
 import tempfile
 import threading
 import tomllib
+import uuid
 
 import numpy as np
 import tomli_w
 
 from ..config import absolutize_paths, apply_set, resolve_build
+from ..schema import ConfigError, esc
 
 
 class UserError(Exception):
@@ -35,17 +38,24 @@ def read_config(path: str, sets: list[str] | None = None, *, scenario: bool = Fa
     config file's folder; relative paths given by `--set` relative to the working directory. The
     resolved config holds them as absolute paths, so it runs from anywhere.
     """
+    name = esc(path)
     if not os.path.isfile(path):
-        raise UserError(f"{path}: no such config file")
+        raise UserError(f"{name}: no such config file")
     try:
         with open(path, "rb") as f:
             raw = tomllib.load(f)
+    except RecursionError:  # tomllib recurses once per level of nesting
+        raise UserError(f"{name}: {_TOO_DEEP}") from None
     except tomllib.TOMLDecodeError as e:
-        raise UserError(f"{path}: invalid TOML: {e}") from None
+        raise UserError(f"{name}: invalid TOML: {esc(e)}") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: cannot read: {e}") from None
+        raise UserError(f"{name}: cannot read: {esc(e)}") from None
+    except ValueError as e:  # an integer of over 4300 digits (Python's limit on int("..."))
+        raise UserError(f"{name}: invalid TOML: {esc(e)}") from None
     if not raw:
-        raise UserError(f"{path}: empty config (write at least one section; see configs/)")
+        raise UserError(f"{name}: empty config (write at least one section; see configs/)")
+    if _depth(raw) > MAX_DEPTH:
+        raise UserError(f"{name}: {_TOO_DEEP}")
     raw = absolutize_paths(raw, os.path.dirname(os.path.abspath(path)))
     for s in sets or []:
         raw = apply_set(raw, s, _parse_value)
@@ -53,11 +63,39 @@ def read_config(path: str, sets: list[str] | None = None, *, scenario: bool = Fa
     return (cfg, scen) if scenario else cfg
 
 
+# Arrays and tables nest at most this deep in a config (its own tables count: `[tune.holdout]` is
+# 2, a pole pair in `[[controllers]]` 4), so that copying, checking and writing it never meets
+# Python's recursion limit.
+MAX_DEPTH = 32
+_TOO_DEEP = f"arrays or tables nested more than {MAX_DEPTH} levels deep"
+
+
+def _depth(value) -> int:
+    """How deep lists and dicts nest in `value` (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        v, d = stack.pop()
+        children = v.values() if isinstance(v, dict) else v if isinstance(v, list) else None
+        if children is None:
+            continue
+        deepest = max(deepest, d)
+        if d <= MAX_DEPTH:  # deeper is refused anyway: no need to walk all of it
+            stack.extend((c, d + 1) for c in children)
+    return deepest
+
+
 def _parse_value(text: str):
     try:
-        return tomllib.loads(f"v = {text}")["v"]
+        value = tomllib.loads(f"v = {text}")["v"]
+    except RecursionError:
+        raise ConfigError(_TOO_DEEP) from None
     except tomllib.TOMLDecodeError:
         return text  # a bare string
+    except ValueError as e:  # an integer of over 4300 digits
+        raise ConfigError(f"invalid value: {esc(e)}") from None
+    if _depth(value) > MAX_DEPTH - 3:  # its deepest place: a key of a [[controllers]] entry
+        raise ConfigError(_TOO_DEEP)
+    return value
 
 
 def to_jsonable(v):
@@ -84,8 +122,36 @@ def metrics_to_json(m: dict) -> dict:
 MARKER = ".avss"  # in every folder avss writes: such a folder may be replaced by a new run
 TMP_PREFIX = ".avss-tmp-"  # + PID + "-": the writing process, so a dead one's folder is stale
 _STALE = re.compile(re.escape(TMP_PREFIX) + r"(\d+)-")
+# The marker's content: the tool, its version and a random id of the run (versions before the
+# id wrote the first part only). A `.avss` that is a folder, a link or anything else is not it.
+_MARKER_TEXT = re.compile(r"written by avss [!-~]{1,64}(, run [0-9a-f]{32})?\n")
+_MARKER_MAX = 256  # bytes: a longer file is not avss's marker
+NAME_MAX = 255  # bytes in one file name (every common filesystem)
 _CHECKED: set[str] = set()  # output folders `check_out` accepted (replaced as a whole)
 _LIVE: set[str] = set()  # temporary folders of this process, removed at exit
+
+
+def _write_marker(folder: str) -> None:
+    with open(os.path.join(folder, MARKER), "w") as f:
+        f.write(f"written by avss {_version()}, run {uuid.uuid4().hex}\n")
+
+
+def has_marker(folder: str) -> bool:
+    """`folder` holds avss's marker: a regular file `.avss` (not a folder, a link or a FIFO)
+    whose content is what avss writes in it. Nothing is followed or created."""
+    try:
+        fd = os.open(os.path.join(folder, MARKER), os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return False
+        data = os.read(fd, _MARKER_MAX + 1)
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+    return _MARKER_TEXT.fullmatch(data.decode("ascii", "replace")) is not None
 
 
 def _pid_alive(pid: int) -> bool:
@@ -93,28 +159,34 @@ def _pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
+    except OverflowError:  # no process has it; avss never wrote it: kept, like a live one
+        return True
     except OSError:  # EPERM: it exists
         return True
     return True
 
 
+def _is_stale(path: str) -> bool:
+    """`path` is a temporary folder that a dead avss process left: its name is
+    `.avss-tmp-PID-...` with that process gone, it is a real folder (not a link) and it holds
+    avss's marker (`AtomicDir` writes it first). Anything else is not avss's to remove."""
+    m = _STALE.match(os.path.basename(path))
+    if m is None or os.path.islink(path) or not os.path.isdir(path):
+        return False
+    return not _pid_alive(int(m.group(1))) and has_marker(path)
+
+
 def clean_stale(parent: str) -> list[str]:
-    """Remove the `.avss-tmp-PID-*` folders in `parent` whose process is dead (left by SIGKILL,
-    or by a crash of the machine); a name without a PID (written before issue 14) is stale too.
-    **Returns:** the removed paths."""
+    """Remove the temporary folders in `parent` that dead avss processes left (`_is_stale`:
+    left by SIGKILL, or by a crash of the machine). **Returns:** the removed paths."""
     removed = []
     try:
         names = os.listdir(parent)
     except OSError:
         return removed
     for name in names:
-        if not name.startswith(TMP_PREFIX):
-            continue
-        m = _STALE.match(name)
-        if m and _pid_alive(int(m.group(1))):
-            continue
         path = os.path.join(parent, name)
-        if os.path.isdir(path) and not os.path.islink(path):
+        if name.startswith(TMP_PREFIX) and _is_stale(path):
             shutil.rmtree(path, ignore_errors=True)
             removed.append(path)
     return removed
@@ -126,11 +198,30 @@ def _remove_live():
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _check_names(out: str, path: str) -> None:
+    """Refuse (`UserError` naming `out`) an output path with a component too long to be a file
+    name, or one named like avss's temporary folders (the cleanup of a later run could take it
+    for a stale one)."""
+    for part in (os.path.abspath(out) + os.sep + path).split(os.sep):
+        if len(os.fsencode(part)) > NAME_MAX:
+            raise UserError(
+                f"{esc(out)}: a path component of {len(os.fsencode(part))} bytes "
+                f"(at most {NAME_MAX} in a file name): {esc(part[:40])}..."
+            )
+    for name in (os.path.basename(os.path.abspath(out)), os.path.basename(path)):
+        if name.startswith(TMP_PREFIX):
+            raise UserError(
+                f"{esc(out)}: a name starting with {TMP_PREFIX} is kept for avss's temporary "
+                "folders; choose another --out"
+            )
+
+
 class AtomicDir:
     """Write an output folder atomically (module docstring).
 
-    `with AtomicDir(path) as tmp:` yields `.avss-tmp-PID-XXXX/` beside `path`; on success the
-    `.avss` marker is written and the folder becomes `path`; on any exception (SIGINT and
+    `with AtomicDir(path) as tmp:` yields `.avss-tmp-PID-XXXX/` beside `path`, with the `.avss`
+    marker written first (so that a run killed by SIGKILL leaves a folder that the next one
+    recognises as stale); on success the folder becomes `path`; on any exception (SIGINT and
     SIGTERM included) it is removed and `path` is untouched.
 
     - `replace`: `True`: an existing `path` is replaced as a whole (renamed aside, the new folder
@@ -143,6 +234,7 @@ class AtomicDir:
 
     def __init__(self, path: str, replace: bool | None = None):
         self.path = os.path.realpath(path)
+        _check_names(path, self.path)
         self.replace = self.path in _CHECKED if replace is None else replace
 
     def __enter__(self) -> str:
@@ -156,6 +248,12 @@ class AtomicDir:
         clean_stale(parent)
         self.tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}-", dir=parent)
         _LIVE.add(self.tmp)
+        try:
+            _write_marker(self.tmp)
+        except BaseException:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            _LIVE.discard(self.tmp)
+            raise
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb):
@@ -168,8 +266,8 @@ class AtomicDir:
                     except OSError:
                         break
                 return False
-            with open(os.path.join(self.tmp, MARKER), "w") as f:
-                f.write(f"written by avss {_version()}\n")
+            if not has_marker(self.tmp):  # the command removed or rewrote it
+                _write_marker(self.tmp)
             if self.replace or not os.path.isdir(self.path):
                 self._swap()
             else:
@@ -210,37 +308,40 @@ def _probe_writable(folder: str, out: str) -> None:
     alone is not enough: it says yes to root for any mode bits and knows nothing of read-only
     mounts, so the probe creates and removes a folder."""
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise UserError(f"{out}: cannot write in {folder} (permission denied)")
+        raise UserError(f"{esc(out)}: cannot write in {esc(folder)} (permission denied)")
     try:
         os.rmdir(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}-probe-", dir=folder))
     except OSError as e:
-        raise UserError(f"{out}: cannot write in {folder} ({e.strerror or e})") from None
+        raise UserError(f"{esc(out)}: cannot write in {esc(folder)} ({esc(e.strerror or e)})") from None
 
 
 def check_out(out: str) -> str:
     """Check an `--out` folder before any work; raises `UserError` (one line, naming it).
 
-    Refused: an empty path; an existing file; a path under a file; a broken symbolic link; a
-    location that cannot be written; a non-empty folder without the `.avss` marker (not written
-    by avss). Accepted folders are replaced as a whole by `AtomicDir`. Also removes stale
-    temporary folders beside it. **Returns:** the resolved path.
+    Refused: an empty path; a path component longer than a file name can be; a name starting
+    with `.avss-tmp-` (avss's temporary folders); an existing file; a path under a file; a broken
+    symbolic link; a location that cannot be written; a non-empty folder without avss's `.avss`
+    marker file (`has_marker`: not written by avss). Accepted folders are replaced as a whole by
+    `AtomicDir`. Also removes stale temporary folders beside it. **Returns:** the resolved path.
     """
     if not out or not out.strip():
         raise UserError("--out: empty path (name an output folder)")
+    shown = esc(out)
     if os.path.islink(out) and not os.path.exists(out):
-        raise UserError(f"{out}: a broken symbolic link")
+        raise UserError(f"{shown}: a broken symbolic link")
     path = os.path.realpath(out)
+    _check_names(out, path)
     if os.path.exists(path):
         if not os.path.isdir(path):
-            raise UserError(f"{out}: exists and is not a folder")
+            raise UserError(f"{shown}: exists and is not a folder")
         try:
             names = os.listdir(path)
         except OSError as e:
-            raise UserError(f"{out}: cannot read the folder ({e.strerror or e})") from None
-        if names and MARKER not in names:
+            raise UserError(f"{shown}: cannot read the folder ({esc(e.strerror or e)})") from None
+        if names and not has_marker(path):
             raise UserError(
-                f"{out}: a non-empty folder that avss did not write (no {MARKER} marker); "
-                "choose another --out or remove it"
+                f"{shown}: a non-empty folder that avss did not write (no {MARKER} marker file "
+                "of avss's); choose another --out or remove it"
             )
         _probe_writable(os.path.dirname(path), out)
     else:
@@ -248,7 +349,7 @@ def check_out(out: str) -> str:
         while not os.path.exists(anc):
             anc = os.path.dirname(anc)
         if not os.path.isdir(anc):
-            raise UserError(f"{out}: {anc} is a file, not a folder")
+            raise UserError(f"{shown}: {esc(anc)} is a file, not a folder")
         _probe_writable(anc, out)
     if os.path.isdir(os.path.dirname(path)):
         clean_stale(os.path.dirname(path))
