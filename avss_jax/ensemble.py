@@ -108,6 +108,7 @@ SPREAD_KEYS = (
     "steady_state_error_pct",
     "control_peak_pct",
     "travel_max",
+    "settle_dev",
 )
 
 

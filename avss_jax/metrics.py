@@ -15,6 +15,10 @@ Conventions (stated once, used everywhere):
   the window. The headline value is the worst step. A step that never reaches 90 % has an
   infinite rise time.
 - **Requirements** (Section 3): rise time <= 0.1 s and overshoot <= 5 %.
+- **Settling** (`settle_dev`, m): the largest `|y - r|` from `settle_delay` (default 1 s) after the
+  road last moves (the end of the eq (5) bump) to the next reference step (or the end). It is
+  what a loop that rings after the disturbance shows; NaN when the road moves until the end (a
+  random road) or never moves, or when no valid sample lies in that window.
 - **Failed runs** (`status != ok`): after the first failure, at sample `k_fail`, the simulator
   freezes the state. Every metric covers only the samples `k < k_fail`: J is their mean (and
   `J_partial` is true), a step that starts at or after `t_{k_fail}` reports NaN (`null` in
@@ -51,18 +55,32 @@ class MetricSettings(eqx.Module):
     rise_max: Float[Array, ""] = eqx.field(converter=_f, default=0.1)
     overshoot_max: Float[Array, ""] = eqx.field(converter=_f, default=5.0)
     step_window: Float[Array, ""] = eqx.field(converter=_f, default=0.7)
+    settle_delay: Float[Array, ""] = eqx.field(converter=_f, default=1.0)
 
     # `u_max` defaults to `plant.u_max` in a config (`avss_jax.config`)
     CONTEXT_KEYS: ClassVar[tuple[str, ...]] = ("u_max",)
 
     def __check_init__(self):
-        check_positive(self, ("y_max", "u_max", "rise_max", "overshoot_max", "step_window"))
+        check_positive(self, ("y_max", "u_max", "rise_max", "overshoot_max", "step_window", "settle_delay"))
 
 
 def performance_index(t, y, y_ref, u, y_max, u_max) -> Float[Array, ""]:
     """J of eq (17) by the rectangle rule on the samples (module docstring)."""
     del t
     return jnp.mean(((y - y_ref) / y_max) ** 2 + (u / u_max) ** 2)
+
+
+def step_windows(reference: StepSequence, t_final: float, step_window=jnp.inf):
+    """The window of each reference step (module docstring): from the step to the next one, the
+    end, or `step_window` seconds after it, whichever comes first. Used by `step_metrics` and by
+    the tuner's smooth surrogates, so both judge the same samples.
+
+    **Returns:** `(starts, ends, previous levels, levels)`, one entry per step.
+    """
+    times, levels = reference.times, reference.levels
+    prev = jnp.concatenate([jnp.zeros(1, levels.dtype), levels[:-1]])
+    ends = jnp.minimum(jnp.concatenate([times[1:], jnp.full(1, t_final)]), times + step_window)
+    return times, ends, prev, levels
 
 
 def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.inf, *, valid=None):
@@ -75,10 +93,7 @@ def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.
     horizon, or without a valid sample in its window).
     """
     valid = jnp.ones(jnp.shape(t), bool) if valid is None else valid
-    times = reference.times
-    levels = reference.levels
-    prev = jnp.concatenate([jnp.zeros(1, levels.dtype), levels[:-1]])
-    ends = jnp.minimum(jnp.concatenate([times[1:], jnp.full(1, t_final)]), times + step_window)
+    times, ends, prev, levels = step_windows(reference, t_final, step_window)
 
     def one(t0, t1, y0, y1):
         size = y1 - y0
@@ -104,6 +119,23 @@ def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.
     return jax.vmap(one)(times, ends, prev, levels)
 
 
+def settle_window(t, w, reference: StepSequence, t_final, delay):
+    """The samples of `settle_dev` (module docstring): from `delay` after the last sample at which
+    the road height `w` changed to the first reference step at or after that (or `t_final`)."""
+    moving = jnp.concatenate([jnp.zeros(1, bool), w[1:] != w[:-1]])
+    t0 = jnp.max(jnp.where(moving, t, -jnp.inf)) + delay
+    t1 = jnp.minimum(jnp.min(jnp.where(reference.times >= t0 - 1e-12, reference.times, jnp.inf)), t_final)
+    return (t >= t0 - 1e-12) & (t < t1 - 1e-12)
+
+
+def settle_deviation(t, y, y_ref, w, reference: StepSequence, t_final, delay, *, valid=None):
+    """`settle_dev` (module docstring): the largest `|y - y_ref|` on `settle_window`."""
+    win = settle_window(t, w, reference, t_final, delay)
+    win = win if valid is None else win & valid
+    dev = jnp.max(jnp.where(win, jnp.abs(y - y_ref), -jnp.inf))
+    return jnp.where(jnp.any(win), dev, jnp.nan)
+
+
 def _nanmax(a):
     return jnp.where(jnp.all(jnp.isnan(a)), jnp.nan, jnp.nanmax(a))
 
@@ -127,7 +159,7 @@ def compute_metrics(
     (peak |u| as % of u_max), `control_rms`, `body_acc_rms`, `body_acc_peak`, `travel_max`,
     `tyre_deflection_rms`, `tyre_load_ratio_peak`, the comfort and road-holding metrics of the
     module docstring (`body_acc_wk_rms`, `tyre_load_rms_ratio`, `time_off_ground_s`,
-    `travel_rms`, `travel_limit_use`), `meets_rise`, `meets_overshoot`,
+    `travel_rms`, `travel_limit_use`), `settle_dev`, `meets_rise`, `meets_overshoot`,
     `meets_requirements`, `status`, `k_fail`, and the controller counters. Every metric covers
     only the samples before `k_fail` (module docstring).
     """
@@ -158,6 +190,9 @@ def compute_metrics(
         * jnp.sum(valid & (out["tyre_load"] < -(plant.ms + plant.mu) * 9.81)),
         "travel_rms": jnp.sqrt(_masked_mean(sol.y**2, valid)),
         "travel_limit_use": _masked_max(jnp.abs(sol.y), valid) / settings.y_max,
+        "settle_dev": settle_deviation(
+            sol.t, sol.y, sol.y_ref, sol.w, reference, t_final, settings.settle_delay, valid=valid
+        ),
         "meets_rise": meets_rise & ok,
         "meets_overshoot": meets_over & ok,
         "meets_requirements": meets_rise & meets_over & ok,

@@ -61,7 +61,14 @@ from .controllers.fbl import FBL, lie_derivatives
 from .controllers.fbl_sky import SkyFBL, sky_lie_derivatives
 from .ensemble import perturb
 from .experiment import evaluate
-from .metrics import MetricSettings, compute_metrics, performance_index, step_metrics
+from .metrics import (
+    MetricSettings,
+    compute_metrics,
+    performance_index,
+    settle_window,
+    step_metrics,
+    step_windows,
+)
 from .params import ParameterError, PlantParams
 from .plant import outputs
 from .poles import PoleParam
@@ -73,7 +80,7 @@ AGGREGATES = ("mean", "softmax", "cvar")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
 
 
-_NONNEG_SETTINGS = ("model_pole", "s_min", "rise_target", "overshoot_target")
+_NONNEG_SETTINGS = ("model_pole", "s_min", "rise_target", "overshoot_target", "settle_target")
 
 
 class TuneSettings(eqx.Module):
@@ -99,6 +106,11 @@ class TuneSettings(eqx.Module):
       selection ranks feasible iterates by mean `J + w_comfort a_w + w_tyre tyre` on the exact
       plant instead of mean J. Both 0 (the default) leave the objective, its compiled program and
       the selection exactly as without them.
+    - `w_settle`, `settle_target` (m): the settling term, `w_settle` x the mean square of `(y -
+      r) / settle_target` on the window of `metrics.settle_dev` (from `metrics.settle_delay`
+      after the bump to the next step), and, with `settle_target > 0`, the validation's bound on
+      `settle_dev` (every member within it). Both 0 (the default) leave the objective, its
+      program and the selection as without them.
     - `beta`: sharpness of the smooth hinges (a transition ~ `1/beta` wide, relative).
     - `kappa_rise`: width of the soft crossing, as a fraction of the step.
     - `kappa_overshoot`: temperature of the soft maximum, as a fraction of the step.
@@ -144,6 +156,8 @@ class TuneSettings(eqx.Module):
     segment: int = eqx.field(static=True, default=0)
     rise_target: float = 0.0
     overshoot_target: float = 0.0
+    w_settle: float = 0.0
+    settle_target: float = 0.0
 
     def __check_init__(self):
         for f in dataclasses.fields(self):
@@ -220,14 +234,15 @@ def _hinge(x, beta):
     return jax.nn.softplus(beta * x) / beta
 
 
-def soft_step_metrics(t, y, reference: StepSequence, t_final: float, Ts: float, s: TuneSettings):
-    """Smooth per-step rise time (s) and overshoot (%) on the windows of `step_metrics`.
+def soft_step_metrics(
+    t, y, reference: StepSequence, t_final: float, Ts: float, s: TuneSettings, step_window=jnp.inf
+):
+    """Smooth per-step rise time (s) and overshoot (%) on the windows of `step_metrics`
+    (`metrics.step_windows`, the same `step_window`).
 
     **Returns:** `(rise, overshoot, valid)`, one entry per step of `reference`.
     """
-    times, levels = reference.times, reference.levels
-    prev = jnp.concatenate([jnp.zeros(1, levels.dtype), levels[:-1]])
-    ends = jnp.concatenate([times[1:], jnp.full(1, t_final)])
+    times, ends, prev, levels = step_windows(reference, t_final, step_window)
 
     def one(t0, t1, y0, y1):
         size = y1 - y0
@@ -326,7 +341,9 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
     ms = problem.metrics
     t_final = sim.n_steps * sim.Ts
     J = performance_index(sol.t, sol.y, sol.y_ref, sol.u, ms.y_max, ms.u_max)
-    rise, over, valid = soft_step_metrics(sol.t, sol.y, problem.reference, t_final, sim.Ts, settings)
+    rise, over, valid = soft_step_metrics(
+        sol.t, sol.y, problem.reference, t_final, sim.Ts, settings, ms.step_window
+    )
     b = settings.beta
     rise_t, over_t = settings.targets(ms)
     p_rise = jnp.sum(jnp.where(valid, _hinge(rise / rise_t - 1.0, b), 0.0))
@@ -361,12 +378,19 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
         + settings.w_travel * p_travel
     )
     extra = {}
+    if not (isinstance(settings.w_settle, (int, float)) and settings.w_settle == 0):
+        win = settle_window(sol.t, sol.w, problem.reference, t_final, ms.settle_delay)
+        tol = settings.settle_target if settings.settle_target > 0 else 1e-3
+        dev2 = jnp.where(win, ((sol.y - sol.y_ref) / tol) ** 2, 0.0)
+        p_settle = jnp.sum(dev2) / jnp.maximum(jnp.sum(win), 1)
+        L = L + settings.w_settle * p_settle
+        extra["p_settle"] = p_settle
     if settings.comfort_active:  # issue 17; absent at weight 0, so that program stays the same
         out = outputs(sol.x, sol.w, sp)
         p_comfort = weighted_rms(out["body_acc"], sim.Ts)
         p_tyre = jnp.sqrt(jnp.mean(out["tyre_load_ratio"] ** 2))
         L = L + settings.w_comfort * p_comfort + settings.w_tyre * p_tyre
-        extra = {"p_comfort": p_comfort, "p_tyre": p_tyre}
+        extra.update(p_comfort=p_comfort, p_tyre=p_tyre)
     L = jnp.where(jnp.isfinite(L), L, 1e3)  # a diverged run is a bad run, not a NaN gradient
     parts = {
         "J": J,
@@ -537,14 +561,22 @@ def validate(problem: Problem, theta, validation: Validation, settings: TuneSett
     over = np.nan_to_num(np.asarray(m["overshoot_pct"], dtype=float), nan=np.inf)
     ok = np.asarray(m["status"]) == 0
     J = np.asarray(m["J"], dtype=float)
+    feasible = ok & (rise <= rise_t + 1e-12) & (over <= over_t)
+    if settings.settle_target > 0:
+        settle = np.nan_to_num(np.asarray(m["settle_dev"], dtype=float), nan=np.inf)
+        feasible &= settle <= settings.settle_target
+        extra = {"settle_max": float(np.max(settle)), "settle_target": float(settings.settle_target)}
+    else:
+        extra = {}
     out = {
-        "feasible": bool(np.all(ok & (rise <= rise_t + 1e-12) & (over <= over_t))),
+        "feasible": bool(np.all(feasible)),
         "J_mean": float(np.mean(J)),
         "J_max": float(np.max(J)),
         "rise_max": float(np.max(rise)),
         "overshoot_max": float(np.max(over)),
         "n_meet": int(np.sum(np.asarray(m["meets_requirements"]))),
         "n": int(J.shape[0]),
+        **extra,
     }
     if settings.comfort_active:  # issue 17: the selection ranks by the weighted sum (`_score`)
         aw = float(np.mean(np.asarray(m["body_acc_wk_rms"], dtype=float)))
@@ -563,7 +595,10 @@ def _score(v: dict, rise_t: float, over_t: float) -> tuple:
     (infeasible)."""
     if v["feasible"]:
         return (0, v.get("score", v["J_mean"]))
-    return (1, max(v["rise_max"] / rise_t, v["overshoot_max"] / over_t))
+    violation = max(v["rise_max"] / rise_t, v["overshoot_max"] / over_t)
+    if "settle_max" in v:  # `settle_target` set: its bound counts too
+        violation = max(violation, v["settle_max"] / v["settle_target"])
+    return (1, violation)
 
 
 def trajectory(problem: Problem, theta, i: int = 0) -> Solution:

@@ -387,7 +387,7 @@ def section_tail(out: str, results: dict) -> str:
         "|---|---|---|---|",
     ]
     tail = {}
-    for name in ("fbl_tuned", "fbl_fast"):
+    for name in ("fbl_tuned", "fbl_fast", "fbl_2dof"):
         m = evaluate_members(
             plants, jnp.asarray(x0), scen.road, scen.controllers[name], scen.reference, scen.sim, scen.metrics
         )
@@ -403,7 +403,7 @@ def section_tail(out: str, results: dict) -> str:
 
     chaos = {}
     ms = float(cli.read_config(os.path.join(CONFIGS, "paper.toml"), sets)["plant"]["ms"])
-    for name in ("fbl_tuned", "fbl_fast"):
+    for name in ("fbl_tuned", "fbl_fast", "fbl_2dof"):
         ys = []
         for rel in (0.0, 1e-14):
             cfg = cli.read_config(

@@ -70,6 +70,7 @@ def _members(meets, rise):
         "steady_state_error_pct": np.zeros(n),
         "control_peak_pct": np.full(n, 100.0),
         "travel_max": np.full(n, 0.03),
+        "settle_dev": np.full(n, 5e-4),
         "meets_requirements": np.asarray(meets),
         "status": np.zeros(n, dtype=int),
     }

@@ -101,6 +101,19 @@ def test_tail_of_the_tuned_fbl_is_thin(reproduced):
 
 
 @pytest.mark.slow
+def test_two_dof_fbl_meets_in_all_64_and_contracts(reproduced):
+    """The settling controller: 64 of 64 perturbed members meet the requirements, its paper-run
+    ensemble says "met" with J below every PID member's, and a 1e-14 change of `plant.ms` moves
+    its travel by at most 1e-9 m (the travel-only FBLs: millimetres)."""
+    _, _, results = reproduced
+    assert results["tail"]["fbl_2dof"]["n"] == 64 and results["tail"]["fbl_2dof"]["n_meet"] == 64
+    m = results["paper"]
+    assert m["fbl_2dof"]["ensemble"]["verdict"] == "met"
+    assert m["fbl_2dof"]["ensemble"]["J"]["max"] < m["pid"]["ensemble"]["J"]["min"]
+    assert results["chaos_dy_m"]["fbl_2dof"] <= 1e-9 < 1e-4 < results["chaos_dy_m"]["fbl_tuned"]
+
+
+@pytest.mark.slow
 def test_accuracy_block_bounds_the_documented_error(reproduced):
     _, _, results = reproduced
     acc = results["accuracy"]

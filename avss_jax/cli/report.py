@@ -10,6 +10,10 @@ PAPER_TABLE4 = {
     "control_peak_pct": ("Control input [% of max]", "<= 100", {"NNFBL": 0.017, "PID": 0.149}),
     "J": ("Performance index J", "min", {"NNFBL": 0.020, "PID": 0.432}),
 }
+# Rows of ours that the paper does not report.
+EXTRA_ROWS = {
+    "settle_dev": ("Settling: max abs(y - r) 1 s after the bump to the next step [m]", "<= 0.001"),
+}
 
 
 def _cell(v):
@@ -55,6 +59,9 @@ def table4_markdown(metrics: dict[str, dict], cfg: dict) -> str:
             + _range(metrics[n], key)
             for n in names
         ]
+        lines.append("| " + " | ".join(row) + " |")
+    for key, (label, spec) in EXTRA_ROWS.items():
+        row = [label, spec, "", ""] + [_cell(metrics[n].get(key)) + _range(metrics[n], key) for n in names]
         lines.append("| " + " | ".join(row) + " |")
     for key, label in (("meets_requirements", "Meets rise & overshoot"), ("status", "Status")):
         row = [label, "", "", ""] + [

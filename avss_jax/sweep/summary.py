@@ -30,6 +30,7 @@ SUMMARY_METRICS = (
     "tyre_load_rms_ratio",
     "time_off_ground_s",
     "travel_rms",
+    "settle_dev",
 )
 # issue 17: with a passive controller in the sweep, each controller's ratio to it, per scenario.
 RATIO_METRICS = (
