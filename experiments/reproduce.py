@@ -27,6 +27,8 @@ the sections and checks that the README's blocks equal what they render. Section
   the exact plant with SciPy's DOP853 (rtol 1e-13), restarted at every sample and at the bump's
   kinks; the block gives the largest travel difference at `sim.n_sub` = 1 and 2 (needs SciPy,
   in the `test` extra).
+- `tunerandom`: `python -m experiments.tune_vs_random`: `avss tune configs/tune_fbl_2dof.toml`
+  against random search with the same budget and validation in the tuner's neighbourhood.
 - `sweep`: `avss sweep configs/sweep_speed_height.toml` (V x a, 8 x 8): per controller, the
   scenarios that meet the requirements and those that beat the Table 2 PID on J.
 - `comfort`: `python -m experiments.comfort`: comfort and road holding of every controller as
@@ -76,6 +78,7 @@ SECTIONS = (
     "comfort",
     "roadclass",
     "skytune",
+    "tunerandom",
     "bode",
     "perf",
     "sweepbench",
@@ -750,6 +753,16 @@ def section_roadclass(out: str, results: dict) -> str:
     return "\n".join(lines)
 
 
+def section_tunerandom(out: str, results: dict) -> str:
+    """`python -m experiments.tune_vs_random`: `avss tune configs/tune_fbl_2dof.toml` against
+    random search in the tuner's neighbourhood with the same budget and validation (5 seeds)."""
+    from experiments import tune_vs_random
+
+    r = tune_vs_random.run(seeds=5, log=lambda m: print(f"[reproduce] {m}", file=sys.stderr, flush=True))
+    results["tunerandom"] = r
+    return tune_vs_random.markdown(r)
+
+
 def section_skytune(out: str, results: dict) -> str:
     """`avss tune configs/tune_fbl_sky.toml` (issue 17): the skyhook FBL tuned with comfort and
     tyre-load terms on the eq (5) bump; before/after on the exact plant against passive (`avss run`
@@ -1013,6 +1026,7 @@ RUNNERS = {
     "nncontrol": section_nncontrol,
     "roadclass": section_roadclass,
     "skytune": section_skytune,
+    "tunerandom": section_tunerandom,
     "bode": section_bode,
     "perf": section_perf,
     "sweepbench": section_sweepbench,

@@ -14,28 +14,17 @@ import numpy as np
 import pytest
 
 from avss_jax.cli.common import read_config
-from avss_jax.cli.tune import resolve_tune
-from avss_jax.config import resolve_build
-from avss_jax.poles import PoleParam
-from avss_jax.schema import keys_of
-from avss_jax.tune import Problem, TuneSettings, jitter, make_scenarios, objective, value_and_grad
+from avss_jax.cli.tune import prepare
+from avss_jax.tune import objective, value_and_grad
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _problem(config, sets=(), members=2):
-    raw = read_config(os.path.join(ROOT, "configs", config), list(sets))
-    cfg, scen = resolve_build(raw)
-    t = resolve_tune(cfg)
-    param = PoleParam(tuple(t["factors"]), s_max=t["s_max"] or None, Ts=scen.sim.Ts)
-    settings = TuneSettings(**{k: t[k] for k in keys_of(TuneSettings)})
-    plants, roads, _ = make_scenarios(scen.plant, scen.road, **t["scenarios"])
-    jp, jr = jitter(plants, roads, members, t["jitter_t_start"], t["jitter_V"], t["seed"])
-    ctrl = scen.controllers[t["controller"]]
-    prob = Problem(
-        param, ctrl, jp, jr, scen.reference, scen.sim, scen.metrics, t["prefilter"], members, t["sky"]
-    )
-    return prob, settings, t["learning_rate"]
+    """The tuner's problem for `config` (`avss tune`'s own set-up), with `members` jittered bumps."""
+    sets = [*sets, f"tune.members={members}"]
+    prep = prepare(*read_config(os.path.join(ROOT, "configs", config), sets, scenario=True))
+    return prep["problem"], prep["settings"], prep["t"]["learning_rate"]
 
 
 def _check(prob, settings, h):

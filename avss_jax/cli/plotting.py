@@ -108,18 +108,38 @@ def control_figure(t, us: dict, u_max, path, title="Control input (Figs 8, 9)"):
     _save(fig, path)
 
 
+def chaos_figure(t, dys: dict, rel, path):
+    """`|y_member - y|` against time for each controller: the travel change when the plant's
+    parameters move by `rel` relative (an ensemble's first member). A loop that contracts stays
+    near `rel` times the travel; a chaotic one grows to millimetres."""
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, dy in dys.items():
+        ax.semilogy(t, np.maximum(np.nan_to_num(np.asarray(dy), nan=1.0), 1e-18), lw=1.0, label=name)
+    ax.set(
+        xlabel="time [s]",
+        ylabel="|travel change| [m]",
+        ylim=(1e-18, 1.0),
+        title=f"Travel change under a {rel:g} relative perturbation of the plant",
+    )
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    _save(fig, path)
+
+
 def draw(jobs) -> None:
     """Draw `(function, arguments, axes)` jobs (`cli.figure_workers`) in this process."""
     for name, args, _ in jobs:
         globals()[name](*args)
 
 
-def write_run_figures(fig_dir, t, w, y_ref, ys, us, u_max):
+def write_run_figures(fig_dir, t, w, y_ref, ys, us, u_max, dys=None, rel=None):
     """Every figure of `avss run` in `fig_dir`: road (Fig. 3), travel (Figs 6, 7) of all and of
-    each controller, control (Figs 8, 9)."""
+    each controller, control (Figs 8, 9), and the chaos figure with an ensemble."""
     from .figure_workers import run_figure_jobs
 
-    draw(run_figure_jobs(fig_dir, t, w, y_ref, ys, us, u_max))
+    draw(run_figure_jobs(fig_dir, t, w, y_ref, ys, us, u_max, dys, rel))
 
 
 def serve() -> None:

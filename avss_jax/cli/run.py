@@ -125,6 +125,12 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
                 arrays.update(t=np.asarray(sol.t), w=np.asarray(sol.w), y_ref=np.asarray(sol.y_ref))
             for k in ("x", "y", "u"):
                 arrays[f"{name}.{k}"] = np.asarray(getattr(sol, k))
+            if members is not None:  # the chaos figure: member 0's plant (its parameters only)
+                plant0 = jax.tree.map(lambda a: a[0], members[0])
+                sol0, _ = evaluate_jit(plant0, scen.road, ctrl, scen.reference, scen.sim, scen.metrics)
+                dy = np.abs(np.asarray(sol0.y) - np.asarray(sol.y))
+                arrays[f"{name}.dy_member0"] = dy
+                mm["ensemble"]["travel_change_member0"] = float(np.max(dy))
             if workers is not None:
                 job = controller_figure_job(fig_dir, arrays["t"], arrays["y_ref"], name, arrays[f"{name}.y"])
                 workers.submit(job)
@@ -166,6 +172,8 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
             {n: arrays[f"{n}.y"] for n in results},
             {n: arrays[f"{n}.u"] for n in results},
             float(scen.metrics.u_max),
+            {n: arrays[f"{n}.dy_member0"] for n in results if f"{n}.dy_member0" in arrays},
+            ens["rel"],
         )
         if workers is not None:  # the figures of all controllers; each one's is drawn already
             for job in summary_figure_jobs(*figures):

@@ -112,25 +112,14 @@ def _finite_max(a):
     return v if math.isfinite(v) else None
 
 
-def run(args) -> int:
-    import jax.numpy as jnp
-
+def prepare(cfg: dict, scen) -> dict:
+    """Everything `avss tune` builds from a resolved config before it runs: the `[tune]` keys
+    (`t`), the `PoleParam`, the `TuneSettings`, the tuning grid (`plants`, `roads`, `rows`), the
+    jittered `problem` and the unjittered `base`, the `validation` and `hold`-out sets, `theta0`
+    and the optimiser (shared with `experiments.tune_vs_random` and the tests)."""
     from ..poles import PoleParam
-    from ..tune import (
-        Problem,
-        TuneSettings,
-        Validation,
-        evaluate_set,
-        jitter,
-        make_optimizer,
-        make_scenarios,
-        trajectory,
-        tune,
-        validate,
-    )
-    from .plotting import control_figure, loss_figure, travel_figure
+    from ..tune import Problem, TuneSettings, Validation, jitter, make_optimizer, make_scenarios
 
-    cfg, scen = read_config(args.config, args.set, scenario=True)
     t = resolve_tune(cfg)
     ctrl = scen.controllers[t["controller"]]
     param = PoleParam(tuple(t["factors"]), s_max=t["s_max"] or None, Ts=scen.sim.Ts)
@@ -152,6 +141,38 @@ def run(args) -> int:
     if t["holdout"]:
         hold = make_scenarios(scen.plant, scen.road, **t["holdout"])
     opt = make_optimizer(t["optimizer"], t["learning_rate"], t["clip"], t["schedule"], t["iterations"])
+    base = Problem(
+        param, ctrl, plants, roads, scen.reference, scen.sim, scen.metrics, t["prefilter"], tune_sky=t["sky"]
+    )
+    return dict(
+        t=t,
+        param=param,
+        settings=settings,
+        plants=plants,
+        roads=roads,
+        rows=rows,
+        problem=problem,
+        base=base,
+        theta0=theta0,
+        validation=validation,
+        hold=hold,
+        opt=opt,
+    )
+
+
+def run(args) -> int:
+    import jax.numpy as jnp
+
+    from ..tune import evaluate_set, trajectory, tune, validate
+    from .plotting import control_figure, loss_figure, travel_figure
+
+    cfg, scen = read_config(args.config, args.set, scenario=True)
+    prep = prepare(cfg, scen)
+    t, param, settings, rows = prep["t"], prep["param"], prep["settings"], prep["rows"]
+    problem, theta0, validation, hold, opt = (
+        prep[k] for k in ("problem", "theta0", "validation", "hold", "opt")
+    )
+    members = t["members"]
     rise_t, over_t = (float(v) for v in settings.targets(scen.metrics))
 
     name = t["controller"]
@@ -196,9 +217,7 @@ def run(args) -> int:
         validation=validation,
         patience=t["patience"],
     )
-    base = Problem(
-        param, ctrl, plants, roads, scen.reference, scen.sim, scen.metrics, t["prefilter"], tune_sky=t["sky"]
-    )
+    base = prep["base"]
 
     def check(theta):
         c = base.controller_at(jnp.asarray(theta))
@@ -258,7 +277,7 @@ def run(args) -> int:
         control_figure(
             tt,
             {k: np.asarray(s.u) for k, s in sols.items()},
-            float(ctrl.u_max),
+            float(problem.controller.u_max),
             os.path.join(fig_dir, "control_before_after.png"),
             title=f"Control input, {name} before/after tuning",
         )
