@@ -1,7 +1,9 @@
 """avss_jax: the servo-hydraulic quarter-car active suspension of Pedro & Dahunsi (2011) in JAX."""
 
-from . import _runtime
+from . import _entry, _runtime
 
+if _runtime.is_cli():  # the `avss` command: signals end it cleanly, from here on (avss_jax/_entry.py)
+    _entry.install()
 _runtime.configure_isa()  # reproducible CPU arithmetic, before JAX starts (avss_jax/_runtime.py)
 _runtime.configure_loops()  # a closed loop's samples in one compiled function, not ~25 launches
 if _runtime.is_cli():  # the `avss` command: every core as a host device, before JAX starts

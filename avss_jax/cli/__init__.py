@@ -4,7 +4,8 @@ Every user error (bad config, missing or corrupt file, unusable `--out`, bad arg
 line on stderr and exit code 2, with no traceback and no output folder left behind (keys and
 paths in it have their control characters escaped, `avss_jax.schema.esc`). SIGINT exits
 130 ("avss: interrupted"), SIGTERM and SIGHUP 128 + the signal number ("avss: terminated"), and
-the temporary folder is removed on every exit that Python sees.
+the temporary folder is removed; the first signal decides, later ones are ignored. The command's
+handlers are installed before JAX is imported and never raise (avss_jax/_entry.py).
 
 Output folders (`AtomicDir`): everything is written into `.avss-tmp-PID-XXXX/` beside `--out`,
 which becomes `--out` only when complete. A folder written by avss carries a `.avss` marker: a
@@ -25,6 +26,7 @@ import sys
 import tempfile as tempfile  # noqa: F401  (the tests patch cli.tempfile.mkdtemp)
 import threading
 
+from .. import _entry
 from ..schema import ConfigError, esc
 from . import identify, run, sweep, tune
 from .common import AtomicDir as AtomicDir
@@ -105,7 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     handlers = {}
-    if threading.current_thread() is threading.main_thread():
+    # The `avss` command's own handlers (avss_jax/_entry.py) end the process on a signal without
+    # raising; `main([...])` called from Python raises `KeyboardInterrupt` / `Terminated` instead.
+    if not _entry.installed() and threading.current_thread() is threading.main_thread():
         for s in (signal.SIGTERM, signal.SIGHUP):
             handlers[s] = signal.signal(s, _raise_terminated)
     try:

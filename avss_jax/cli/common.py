@@ -4,6 +4,7 @@ and the atomic output folders (`AtomicDir`, see `avss_jax.cli`)."""
 from __future__ import annotations
 
 import atexit
+import contextlib
 import math
 import os
 import re
@@ -18,6 +19,7 @@ import uuid
 import numpy as np
 import tomli_w
 
+from .. import _entry
 from ..config import absolutize_paths, apply_set, resolve_build
 from ..schema import ConfigError, esc
 
@@ -187,7 +189,9 @@ def clean_stale(parent: str) -> list[str]:
     for name in names:
         path = os.path.join(parent, name)
         if name.startswith(TMP_PREFIX) and _is_stale(path):
+            _LIVE.add(path)  # a signal now: the handler finishes the removal (its marker may be gone)
             shutil.rmtree(path, ignore_errors=True)
+            _LIVE.discard(path)
             removed.append(path)
     return removed
 
@@ -196,6 +200,26 @@ def clean_stale(parent: str) -> list[str]:
 def _remove_live():
     for tmp in list(_LIVE):
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+_entry.register(_remove_live)  # a signal ends the `avss` command without running atexit
+
+_SIGNALS = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Steps that must not be cut in two: SIGINT, SIGTERM and SIGHUP wait until the block is done
+    (then the command's handler ends the process, or `KeyboardInterrupt`/`Terminated` is raised
+    there). Main thread only: elsewhere signals reach the main thread anyway."""
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
+    try:
+        yield
+    finally:
+        if in_main:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, _SIGNALS)
 
 
 def _check_names(out: str, path: str) -> None:
@@ -246,13 +270,16 @@ class AtomicDir:
             d = os.path.dirname(d)
         os.makedirs(parent, exist_ok=True)
         clean_stale(parent)
-        self.tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}-", dir=parent)
-        _LIVE.add(self.tmp)
+        self.tmp = None
         try:
-            _write_marker(self.tmp)
+            with _signals_held():  # no folder of ours that is not recorded in `_LIVE`
+                self.tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}-", dir=parent)
+                _LIVE.add(self.tmp)
+                _write_marker(self.tmp)
         except BaseException:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            _LIVE.discard(self.tmp)
+            if self.tmp is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                _LIVE.discard(self.tmp)
             raise
         return self.tmp
 
@@ -279,20 +306,16 @@ class AtomicDir:
 
     def _swap(self):
         old = self.tmp + "-old"  # a `.avss-tmp-PID-` name: removed as stale if we die here
-        signals = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
-        in_main = threading.current_thread() is threading.main_thread()
-        if in_main:  # no signal between the renames; one that arrives waits until after them
-            signal.pthread_sigmask(signal.SIG_BLOCK, signals)
-        try:
+        with _signals_held():  # no signal between the renames; one that arrives waits until after them
             had_old = os.path.lexists(self.path)
             if had_old:
                 os.rename(self.path, old)
             os.rename(self.tmp, self.path)
-        finally:
-            if in_main:
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, signals)
+            if had_old:
+                _LIVE.add(old)  # a signal during its removal: the handler or atexit finishes it
         if had_old:
             shutil.rmtree(old, ignore_errors=True)
+            _LIVE.discard(old)
 
     def _merge(self):
         for root, _, files in os.walk(self.tmp):
@@ -310,7 +333,8 @@ def _probe_writable(folder: str, out: str) -> None:
     if not os.access(folder, os.W_OK | os.X_OK):
         raise UserError(f"{esc(out)}: cannot write in {esc(folder)} (permission denied)")
     try:
-        os.rmdir(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}-probe-", dir=folder))
+        with _signals_held():  # the probe folder is never left behind
+            os.rmdir(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}-probe-", dir=folder))
     except OSError as e:
         raise UserError(f"{esc(out)}: cannot write in {esc(folder)} ({esc(e.strerror or e)})") from None
 
