@@ -20,7 +20,13 @@ ENTRY = os.path.join(REPO, "avss_jax", "_entry.py")
 AVSS = os.path.join(os.path.dirname(sys.executable), "avss")
 if not os.path.isfile(AVSS):
     AVSS = shutil.which("avss")
+PAPER = os.path.join(REPO, "configs", "paper.toml")
 SHORT = ["--set", "sim.t_final=0.2", "--set", "ensemble.n=0"]
+# The signalled runs: the paper's ten controllers, compiled afresh (no compilation cache, no
+# stored programs), so that every run outlasts its signal on any machine; a warm open-loop run
+# ends within 3 s. The start-up (importing JAX, reading the config) is the same.
+SIGNALLED = ["run", PAPER, *SHORT]
+COLD = dict(os.environ, AVSS_JAX_CACHE="0")
 LINE = {signal.SIGINT: "avss: interrupted", signal.SIGTERM: "avss: terminated (SIGTERM)"}
 
 
@@ -49,9 +55,11 @@ def _interpreter_start() -> float:
 
 
 def _signalled(cmd, plan, timeout=120):
-    """Start `cmd`, send each `(seconds after the start, signal)` of `plan`; returns
-    `(returncode, stderr)`."""
-    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    """Start `cmd` (without caches), send each `(seconds after the start, signal)` of `plan`;
+    returns `(returncode, stderr)`."""
+    p = subprocess.Popen(
+        cmd, cwd=REPO, env=COLD, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
     t0 = time.perf_counter()
     for at, sig in plan:
         time.sleep(max(0.0, at - (time.perf_counter() - t0)))
@@ -70,7 +78,7 @@ def _one_line(err, sig):
 
 @pytest.fixture(scope="module")
 def earlier(tmp_path_factory):
-    """A complete earlier output of `avss run`, and its digest."""
+    """A complete earlier output of `avss run` (the open loop), and its digest."""
     parent = tmp_path_factory.mktemp("signals")
     out = parent / "out"
     r = subprocess.run(
@@ -87,7 +95,7 @@ def test_signals_across_start_up(earlier):
     base = _interpreter_start()
     for i, at in enumerate([0.1 + 2.9 * k / 9 for k in range(10)]):
         sig = (signal.SIGINT, signal.SIGTERM)[i % 2]
-        code, err = _signalled([AVSS, "run", OPEN, "--out", str(out), *SHORT], [(base + at, sig)])
+        code, err = _signalled([AVSS, *SIGNALLED, "--out", str(out)], [(base + at, sig)])
         assert code == 128 + sig, (at, sig, code, err[-3000:])
         _one_line(err, sig)
         assert _digest(out) == before, at
@@ -100,7 +108,7 @@ def test_sigterm_then_sigint_exits_143(earlier):
     base = _interpreter_start()
     for at in (0.6, 1.5):
         plan = [(base + at, signal.SIGTERM), (base + at + 0.02, signal.SIGINT)]
-        code, err = _signalled([AVSS, "run", OPEN, "--out", str(out), *SHORT], plan)
+        code, err = _signalled([AVSS, *SIGNALLED, "--out", str(out)], plan)
         assert code == 143, (at, code, err[-3000:])
         _one_line(err, signal.SIGTERM)
         assert _digest(out) == before
@@ -113,12 +121,36 @@ def test_python_m_avss_jax_cli(earlier):
     parent, out, before = earlier
     base = _interpreter_start()
     plan = [(base + 1.0, signal.SIGINT), (base + 1.003, signal.SIGINT)]
-    code, err = _signalled(
-        [sys.executable, "-m", "avss_jax.cli", "run", OPEN, "--out", str(out), *SHORT], plan
-    )
+    code, err = _signalled([sys.executable, "-m", "avss_jax.cli", *SIGNALLED, "--out", str(out)], plan)
     assert code == 130, (code, err[-3000:])
     _one_line(err, signal.SIGINT)
     assert _digest(out) == before
+
+
+def test_signal_during_the_work(earlier):
+    """Once the run has its temporary folder (compiling and running the controllers): SIGTERM,
+    and a SIGINT 5 ms later, exit 143; the temporary folder is removed."""
+    parent, out, before = earlier
+    p = subprocess.Popen(
+        [AVSS, *SIGNALLED, "--out", str(out)],
+        cwd=REPO,
+        env=COLD,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while not any(n.startswith(f".avss-tmp-{p.pid}-") for n in os.listdir(parent)):
+        assert p.poll() is None and time.time() < deadline, p.communicate()[1][-3000:]
+        time.sleep(0.01)
+    p.send_signal(signal.SIGTERM)
+    time.sleep(0.005)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 143, (p.returncode, err[-3000:])
+    _one_line(err, signal.SIGTERM)
+    assert _digest(out) == before
+    assert sorted(os.listdir(parent)) == ["out"]
 
 
 # -- the handler itself, without JAX (loaded by its path: `import avss_jax._entry` imports JAX) ---
