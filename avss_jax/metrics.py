@@ -23,6 +23,12 @@ Conventions (stated once, used everywhere):
   freezes the state. Every metric covers only the samples `k < k_fail`: J is their mean (and
   `J_partial` is true), a step that starts at or after `t_{k_fail}` reports NaN (`null` in
   `metrics.json`), and a step in progress is measured on its window up to the failure.
+  A run whose J or a state-derived metric (`travel_max`, `control_rms`, `body_acc_rms`,
+  `tyre_deflection_rms`) would not be finite (an input or a state so large that its square
+  overflows, while the state itself stays finite) has failed too: status `nonfinite`, `k_fail`
+  the first sample at which one of their running sums stops being finite (`nonfinite_from`).
+  Metrics that are NaN by definition (a step after the failure or never reached, `settle_dev`
+  without a window) do not count.
 - **Comfort and road holding** (issue 17), over the same valid samples: `body_acc_wk_rms`, the
   ISO 2631-1 weighted RMS body acceleration `a_w` (Wk, `avss_jax.comfort`; m/s^2);
   `tyre_load_rms_ratio` and `tyre_load_ratio_peak`, the RMS and peak dynamic tyre load
@@ -45,6 +51,7 @@ from .comfort import weighted_rms
 from .params import PlantParams, _f, check_positive
 from .plant import outputs
 from .reference import StepSequence
+from .simulate import Status
 
 
 class MetricSettings(eqx.Module):
@@ -149,6 +156,17 @@ def _masked_max(a, valid):
     return jnp.where(jnp.any(valid), jnp.max(jnp.where(valid, a, -jnp.inf)), jnp.nan)
 
 
+def nonfinite_from(squares, y, k_fail):
+    """The first sample `k < k_fail` from which the running sum of one of `squares` (per-sample
+    arrays, >= 0), or `|y|`, is not finite; `len(y)` if none (module docstring, failed runs). For
+    a run without such a sample the metrics' samples are those of the simulator, unchanged."""
+    n = y.shape[0]
+    valid = jnp.arange(n) < k_fail
+    sums = jnp.cumsum(jnp.where(valid, jnp.stack(squares), 0.0), axis=-1)
+    bad = valid & ~(jnp.all(jnp.isfinite(sums), axis=0) & jnp.isfinite(y))
+    return jnp.where(jnp.any(bad), jnp.argmax(bad), n)
+
+
 def compute_metrics(
     sol, plant: PlantParams, reference: StepSequence, settings: MetricSettings, t_final: float
 ) -> dict[str, Array]:
@@ -164,13 +182,17 @@ def compute_metrics(
     only the samples before `k_fail` (module docstring).
     """
     out = outputs(sol.x, sol.w, plant)
-    valid = jnp.arange(sol.t.shape[0]) < sol.k_fail
+    err = ((sol.y - sol.y_ref) / settings.y_max) ** 2 + (sol.u / settings.u_max) ** 2
+    squares = (err, sol.u**2, out["body_acc"] ** 2, out["tyre_deflection"] ** 2)
+    k_bad = nonfinite_from(squares, sol.y, sol.k_fail)
+    k_fail = jnp.minimum(sol.k_fail, k_bad).astype(sol.k_fail.dtype)
+    status = jnp.where(k_bad < sol.k_fail, Status.NONFINITE, sol.status).astype(sol.status.dtype)
+    valid = jnp.arange(sol.t.shape[0]) < k_fail
     rise, over, sse = step_metrics(sol.t, sol.y, reference, t_final, settings.step_window, valid=valid)
     rise_w, over_w, sse_w = _nanmax(rise), _nanmax(over), _nanmax(sse)
     meets_rise = rise_w <= settings.rise_max
     meets_over = over_w <= settings.overshoot_max
-    ok = sol.status == 0
-    err = ((sol.y - sol.y_ref) / settings.y_max) ** 2 + (sol.u / settings.u_max) ** 2
+    ok = status == 0
     m = {
         "J": _masked_mean(err, valid),  # = performance_index on the valid samples
         "J_partial": ~ok,
@@ -196,8 +218,8 @@ def compute_metrics(
         "meets_rise": meets_rise & ok,
         "meets_overshoot": meets_over & ok,
         "meets_requirements": meets_rise & meets_over & ok,
-        "status": sol.status,
-        "k_fail": sol.k_fail,
+        "status": status,
+        "k_fail": k_fail,
     }
     for k in ("n_g_floor", "n_saturated"):
         m[k] = jnp.asarray(sol.counters.get(k, 0))

@@ -1,0 +1,75 @@
+"""Hostile data: runs whose metrics overflow are failed runs (`nonfinite`), never `ok`."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+
+from avss_jax.metrics import nonfinite_from
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _avss(*args, cwd=None):
+    cmd = [sys.executable, "-m", "avss_jax.cli", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd or REPO, timeout=300)
+
+
+def _write(path, text):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as f:
+        f.write(text)
+    return str(path)
+
+
+# -- non-finite metrics -------------------------------------------------------------------------
+
+HUGE_PID = """
+[sim]
+t_final = 0.2
+[ensemble]
+n = 0
+[reference]
+times = [0.05]
+levels = [0.02]
+[[controllers]]
+name = "pid"
+kind = "pid"
+Kp = 1e300
+saturate = false
+[[controllers]]
+name = "open"
+kind = "none"
+"""
+
+
+def test_huge_gain_is_a_nonfinite_failure(tmp_path):
+    """Kp = 1e300 without saturation: u ~ 1e298 is finite, its square in J is not. The run fails
+    (`nonfinite`, at the step) instead of ending `ok` with J = null; the open loop is untouched."""
+    cfg = _write(tmp_path / "huge.toml", HUGE_PID)
+    r = _avss("run", cfg, "--out", str(tmp_path / "out"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    with open(tmp_path / "out" / "metrics.json") as f:
+        m = json.load(f)
+    pid = m["pid"]
+    assert pid["status"] == "nonfinite" and pid["J_partial"] is True, pid
+    assert pid["k_fail"] == 50  # the step at 0.05 s: the first sample whose u**2 overflows
+    assert pid["meets_requirements"] is False
+    for k in ("J", "travel_max", "control_rms", "body_acc_rms", "tyre_deflection_rms"):
+        assert pid[k] is not None, k  # over the samples before the failure
+    assert m["open"]["status"] == "ok" and m["open"]["k_fail"] == 200
+
+
+def test_nonfinite_from():
+    n = 6
+    fine = (jnp.ones(n), jnp.full(n, 2.0))
+    y = jnp.zeros(n)
+    assert int(nonfinite_from(fine, y, n)) == n
+    big = jnp.array([0.0, 1e308, 1e308, 0.0, 0.0, 0.0])  # each finite, their sum is not
+    assert int(nonfinite_from((jnp.ones(n), big), y, n)) == 2
+    nan = jnp.array([0.0, 0.0, 0.0, jnp.nan, 0.0, 0.0])
+    assert int(nonfinite_from((nan,), y, n)) == 3
+    assert int(nonfinite_from((nan,), y, 3)) == n  # after an earlier failure: not counted
+    assert int(nonfinite_from(fine, y.at[4].set(jnp.inf), n)) == 4
