@@ -1,12 +1,17 @@
-"""Hostile data: runs whose metrics overflow are failed runs (`nonfinite`), never `ok`."""
+"""Hostile data: runs whose metrics overflow (never `ok`), and sweep chunks altered after they
+were written (recomputed, not trusted)."""
 
+import csv
 import json
 import os
 import subprocess
 import sys
 
 import jax.numpy as jnp
+import numpy as np
+import pytest
 
+from avss_jax import cli
 from avss_jax.metrics import nonfinite_from
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -73,3 +78,82 @@ def test_nonfinite_from():
     assert int(nonfinite_from((nan,), y, n)) == 3
     assert int(nonfinite_from((nan,), y, 3)) == n  # after an earlier failure: not counted
     assert int(nonfinite_from(fine, y.at[4].set(jnp.inf), n)) == 4
+
+
+# -- sweep chunks --------------------------------------------------------------------------------
+
+TINY_SWEEP = """
+[sim]
+t_final = 0.2
+[reference]
+times = [0.05]
+levels = [0.02]
+[[controllers]]
+name = "pid"
+kind = "pid"
+[[controllers]]
+name = "open"
+kind = "none"
+[sweep]
+mode = "grid"
+chunk_size = 2
+[sweep.grid]
+"plant.ms" = [250.0, 300.0, 350.0, 400.0]
+"""
+
+
+def _csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def sweep_ref(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sweep_checksum")
+    cfg = _write(d / "sweep.toml", TINY_SWEEP)
+    out = d / "out"
+    assert cli.main(["sweep", cfg, "--out", str(out), "--no-figures"]) == 0
+    with open(out / "sweep.csv", "rb") as f:
+        return cfg, out, f.read()
+
+
+def _rewrite(path, change):
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    change(arrays)
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def test_tampered_chunk_is_recomputed(sweep_ref, capsys):
+    """A chunk rewritten as a valid .npz with J x 10 (same spec hash, index and values) is not
+    trusted: its checksum no longer matches; it is recomputed with one line saying so, and the
+    table is the untampered one."""
+    cfg, out, before = sweep_ref
+    chunk = out / "chunks" / "chunk_00001.npz"
+
+    def times_ten(a):
+        for c in ("pid", "open"):
+            a[f"{c}.J"] = a[f"{c}.J"] * 10
+
+    _rewrite(chunk, times_ten)
+    capsys.readouterr()
+    assert cli.main(["sweep", cfg, "--out", str(out), "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if "not trusted" in line]
+    assert lines == [
+        "[avss sweep] chunk 2/2: stored file not trusted (checksum mismatch: its contents "
+        "changed after it was written); recomputing"
+    ], err
+    assert "reused 1 stored chunk" in err
+    with open(out / "sweep.csv", "rb") as f:
+        assert f.read() == before
+    # and a chunk without a checksum (or altered together with its name) is not trusted either
+    _rewrite(chunk, lambda a: a.pop("checksum"))
+    assert cli.main(["sweep", cfg, "--out", str(out), "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    assert "chunk 2/2: stored file not trusted (no checksum); recomputing" in err, err
+    with open(out / "sweep.csv", "rb") as f:
+        assert f.read() == before
+    rows = _csv(out / "sweep.csv")
+    assert len(rows) == 8 and {r["status"] for r in rows} == {"ok"}

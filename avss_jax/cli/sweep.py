@@ -4,9 +4,11 @@
 Writes into `DIR`:
 
 - `chunks/chunk_NNNNN.npz`: each completed chunk, written atomically (temporary file, then
-  `os.replace`) with the sweep's spec hash and its scenario values. A re-run reuses every chunk
-  whose hash, index and values match and whose contents are complete; anything else (a chunk of
-  another sweep, a truncated or corrupt file) is recomputed. `chunks/spec.json` names the sweep
+  `os.replace`) with the sweep's spec hash, its scenario values and a SHA-256 of its arrays
+  (`checksum`: names, dtypes, shapes and bytes). A re-run reuses every chunk whose checksum,
+  hash, index and values match and whose contents are complete; anything else (a chunk of
+  another sweep, a truncated or corrupt file, one whose numbers changed after it was written, one
+  without a checksum) is recomputed, with one line saying why. `chunks/spec.json` names the sweep
   the folder holds.
 - `sweep.csv`: one row per scenario and controller: `scenario`, the swept keys (named like
   `--set` keys), `controller`, every metric of `metrics.json` (same names) and `status` (its
@@ -60,6 +62,7 @@ import contextlib
 import csv
 import fcntl
 import glob
+import hashlib
 import io
 import json
 import os
@@ -278,7 +281,12 @@ class ChunkStore:
         values = self.plan.chunk(i)
         m = values.shape[0]
         try:
-            with open(path, "rb") as f, np.load(f, allow_pickle=False) as z:
+            with open(path, "rb") as f, np.load(f, allow_pickle=False) as npz:
+                z = {k: npz[k] for k in npz.files}
+                if CHECKSUM not in z:
+                    return None, "no checksum"
+                if str(z[CHECKSUM]) != checksum(z):
+                    return None, "checksum mismatch: its contents changed after it was written"
                 if str(z["spec_hash"]) != self.plan.spec_hash or int(z["index"]) != i:
                     return None, "another sweep"
                 if not np.array_equal(z["values"], values):
@@ -307,6 +315,7 @@ class ChunkStore:
         for c, ms in host.items():
             for k, a in ms.items():
                 arrays[f"{c}.{k}"] = np.asarray(a)
+        arrays[CHECKSUM] = np.array(checksum(arrays))
         path = self.path(i)
         tmp = f"{path}.{os.getpid()}.tmp"
         with open(tmp, "wb") as f:
@@ -314,6 +323,20 @@ class ChunkStore:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+
+
+CHECKSUM = "checksum"  # the array of a chunk file that holds `checksum` of the others
+
+
+def checksum(arrays: dict) -> str:
+    """SHA-256 (hex) of a chunk's arrays but `CHECKSUM`: each name, dtype, shape and bytes, in
+    name order (the order in which `np.savez` stores them does not matter)."""
+    h = hashlib.sha256()
+    for name in sorted(k for k in arrays if k != CHECKSUM):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(json.dumps([name, a.dtype.str, list(a.shape)]).encode() + b"\0")
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _atomic_write(path: str, data: bytes) -> None:
