@@ -7,19 +7,25 @@ A model is stored as two files side by side:
 - `model.json`: a sidecar holding what is needed to rebuild the model skeleton and to audit the
   file: format version, the `NNIOLStructure`, the scaling values, the floating dtype, the
   sha256 of `model.eqx`, the sha256 of the training arrays, the caller's config dict and the
-  library versions.
+  library versions, and `model_sha256` (`model_sha256`): a sha256 over the weights' hash and
+  the fields that describe them (kind, structure, scaling, dtype), so that an edited structure
+  (e.g. `delay`, on which no weight shape depends) does not pass.
 
-`load_model` checks the sidecar, the hash of the `.eqx` file, deserialises against a skeleton
-built from the sidecar's structure, and cross-checks the scaling; any failure raises
-`ModelFileError` with a one-line message naming the offending file. It never returns a
-partially or wrongly loaded model.
+`load_model` checks the sidecar (each field's type and range, like a config key), the hash of
+the `.eqx` file, deserialises against a skeleton built from the sidecar's structure,
+cross-checks the scaling, and last checks `model_sha256` (a sidecar without one, written before
+it existed, is checked against its own training settings, `config.identify`, instead); any
+failure raises `ModelFileError` with a one-line message naming the offending file (and the
+field). It never returns a partially or wrongly loaded model.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import platform
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +38,7 @@ from jaxtyping import ArrayLike
 
 from .nniol import NNIOLModel, NNIOLStructure, Scaling
 
-__all__ = ["ModelFileError", "save_model", "load_model", "hash_arrays", "model_paths"]
+__all__ = ["ModelFileError", "save_model", "load_model", "hash_arrays", "model_paths", "model_sha256"]
 
 FORMAT_VERSION = 1
 _SCALING_FIELDS = ("y_mean", "y_std", "u_mean", "u_std")
@@ -77,6 +83,90 @@ def hash_arrays(*arrays: ArrayLike) -> str:
         h.update(f"{a.dtype.str}{a.shape};".encode())
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+# The sidecar fields `model_sha256` covers: the weights (through `eqx_sha256`) and what
+# describes them.
+HASHED_FIELDS = ("kind", "structure", "scaling", "dtype", "eqx_sha256")
+
+
+def model_sha256(sidecar: dict[str, Any]) -> str:
+    """sha256 (hex) of the canonical JSON of the sidecar's `HASHED_FIELDS` ("" if they cannot be
+    written as JSON)."""
+    fields = {k: sidecar.get(k) for k in HASHED_FIELDS}
+    try:
+        text = json.dumps(fields, sort_keys=True, allow_nan=False, separators=(",", ":"))
+    except (TypeError, ValueError):
+        return ""
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def check_model_sha256(sidecar: dict[str, Any], json_path: Path) -> None:
+    """Refuse a sidecar whose `model_sha256` does not match its fields. Without one (sidecars
+    written before it), a structure field that disagrees with the training settings recorded in
+    `config.identify` is refused instead."""
+    if "model_sha256" in sidecar:
+        if sidecar["model_sha256"] != model_sha256(sidecar):
+            raise ModelFileError(
+                f"{json_path}: model_sha256: does not match the sidecar's "
+                f"{', '.join(HASHED_FIELDS)} (edited after it was written?)"
+            )
+        return
+    config = sidecar.get("config")
+    identify = config.get("identify") if isinstance(config, dict) else None
+    if isinstance(identify, dict):
+        for k, v in sidecar["structure"].items():
+            if k in identify and identify[k] != v:
+                raise ModelFileError(
+                    f"{json_path}: structure.{k}: {v!r}, but the model was trained with "
+                    f"config.identify.{k} = {_short(identify[k])}"
+                )
+
+
+def _short(v, n: int = 60) -> str:
+    """`repr(v)`, cut to `n` characters (a 400-digit integer in a message is no help)."""
+    try:
+        r = repr(v)
+    except ValueError:  # an integer over Python's 4300 digits
+        r = f"an integer of over {sys.get_int_max_str_digits()} digits"
+    return r if len(r) <= n else r[: n - 3] + "..."
+
+
+def finite_number(v) -> bool:
+    """`v` is a JSON number (not a bool) that a float holds finitely."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:  # an integer beyond the float range
+        return False
+
+
+def check_dtype(sidecar: dict[str, Any], json_path: Path):
+    """The sidecar's `dtype` as a NumPy dtype: a floating type (what `save_model` writes), else
+    `ModelFileError` naming the field."""
+    name = sidecar["dtype"]
+    try:
+        dtype = jnp.dtype(name)
+    except (TypeError, ValueError):
+        dtype = None
+    if dtype is None or not jnp.issubdtype(dtype, jnp.floating):
+        raise ModelFileError(
+            f"{json_path}: dtype: must be a floating type (float32, float64), got {_short(name)}"
+        )
+    return dtype
+
+
+def read_json(json_path: Path) -> Any:
+    """The sidecar's JSON; `ModelFileError` naming the file if it cannot be read or parsed."""
+    if not json_path.is_file():
+        raise ModelFileError(f"{json_path}: sidecar file missing")
+    try:
+        return json.loads(json_path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:  # ValueError: JSON, or a huge integer
+        raise ModelFileError(f"{json_path}: invalid sidecar JSON ({' '.join(str(e).split())})") from None
+    except RecursionError:
+        raise ModelFileError(f"{json_path}: invalid sidecar JSON (nested too deep)") from None
 
 
 def _file_sha256(path: Path) -> str:
@@ -144,25 +234,21 @@ def save_model(
         "config": {} if config is None else config,
         "versions": _versions(),
     }
+    sidecar["model_sha256"] = model_sha256(sidecar)
     text = json.dumps(sidecar, indent=2, sort_keys=True, allow_nan=False)
     json_path.write_text(text + "\n")
     return eqx_path, json_path
 
 
 def _read_sidecar(json_path: Path) -> dict[str, Any]:
-    if not json_path.is_file():
-        raise ModelFileError(f"{json_path}: sidecar file missing")
-    try:
-        sidecar = json.loads(json_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelFileError(f"{json_path}: invalid sidecar JSON ({e})") from e
+    sidecar = read_json(json_path)
     if not isinstance(sidecar, dict):
         raise ModelFileError(f"{json_path}: invalid sidecar JSON (top level is not an object)")
     for key in ("format_version", "structure", "scaling", "dtype", "eqx_sha256"):
         if key not in sidecar:
             raise ModelFileError(f"{json_path}: invalid sidecar, missing key {key!r}")
     if sidecar["format_version"] != FORMAT_VERSION:
-        raise ModelFileError(f"{json_path}: unsupported format_version {sidecar['format_version']!r}")
+        raise ModelFileError(f"{json_path}: unsupported format_version {_short(sidecar['format_version'])}")
     _check_sidecar(sidecar, json_path)
     return sidecar
 
@@ -174,7 +260,7 @@ def _check_sidecar(sidecar: dict[str, Any], json_path: Path) -> None:
     """Validate the sidecar's fields like config keys: one `ModelFileError` naming the field."""
 
     def bad(field, what, v):
-        raise ModelFileError(f"{json_path}: {field}: {what}, got {v!r}")
+        raise ModelFileError(f"{json_path}: {field}: {what}, got {_short(v)}")
 
     fields = sidecar["structure"]
     if isinstance(fields, dict):
@@ -186,7 +272,7 @@ def _check_sidecar(sidecar: dict[str, Any], json_path: Path) -> None:
         bad("scaling", f"must be an object with exactly the keys {list(_SCALING_FIELDS)}", scaling)
     for k in _SCALING_FIELDS:
         v = scaling[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        if not finite_number(v):
             bad(f"scaling.{k}", "must be a finite number", v)
         if k.endswith("_std") and v <= 0:
             bad(f"scaling.{k}", "must be > 0", v)
@@ -197,6 +283,9 @@ def _check_sidecar(sidecar: dict[str, Any], json_path: Path) -> None:
         bad("data_sha256", "must be a string or null", sidecar["data_sha256"])
     if sidecar.get("config") is not None and not isinstance(sidecar["config"], dict):
         bad("config", "must be an object", sidecar["config"])
+    if "model_sha256" in sidecar and not isinstance(sidecar["model_sha256"], str):
+        bad("model_sha256", "must be a string", sidecar["model_sha256"])
+    check_dtype(sidecar, json_path)
 
 
 def _structure_from(sidecar: dict[str, Any], json_path: Path) -> NNIOLStructure:
@@ -262,10 +351,7 @@ def read_model(
     if digest != sidecar["eqx_sha256"]:
         raise ModelFileError(f"{eqx_path}: sha256 mismatch with {json_path.name} (truncated or corrupt file)")
     dtype = sidecar["dtype"]
-    try:
-        np_dtype = jnp.dtype(dtype)
-    except TypeError as e:
-        raise ModelFileError(f"{json_path}: invalid dtype {dtype!r}") from e
+    np_dtype = check_dtype(sidecar, json_path)
     if jnp.zeros((), np_dtype).dtype != np_dtype:
         raise ModelFileError(
             f"{eqx_path}: stored as {dtype}, which JAX cannot hold now (enable jax_enable_x64)"
@@ -292,4 +378,5 @@ def read_model(
         value = float(getattr(model.scaling, k))
         if k not in stored or not np.isclose(stored[k], value, rtol=1e-6, atol=0.0):
             raise ModelFileError(f"{json_path}: scaling {k} disagrees with {eqx_path.name}")
+    check_model_sha256(sidecar, json_path)  # last: the checks above name what is wrong, if they can
     return model, sidecar

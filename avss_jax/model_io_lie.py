@@ -3,9 +3,11 @@
 The same format, checks and refusals as the NNIOL model files (`avss_jax.model_io`): `model.eqx`
 (`eqx.tree_serialise_leaves` of the `LieNetworks`) beside a `model.json` sidecar holding the
 format version, `kind = "LieNetworks"`, the structure, the scaling, the dtype, the sha256 of
-`model.eqx` and of the training data, the caller's config and the library versions. `load_lie`
-raises `ModelFileError` with one line naming the file for a missing, truncated, corrupt or
-mismatched file, or a sidecar field of the wrong type; it never returns a partially loaded model.
+`model.eqx` and of the training data, the caller's config, the library versions and
+`model_sha256` (`avss_jax.model_io.model_sha256`: the weights and the fields beside them).
+`load_lie` raises `ModelFileError` with one line naming the file for a missing, truncated,
+corrupt or mismatched file, an edited sidecar, or a sidecar field of the wrong type; it never
+returns a partially loaded model.
 """
 
 from __future__ import annotations
@@ -27,8 +29,14 @@ from .model_io import (
     _dtype_of,
     _file_sha256,
     _leaf_from_file,
+    _short,
     _versions,
+    check_dtype,
+    check_model_sha256,
+    finite_number,
     hash_arrays,
+    model_sha256,
+    read_json,
 )
 from .model_io import model_paths as model_paths
 from .nn_lie import LieNetworks, LieScaling, LieStructure
@@ -63,13 +71,14 @@ def save_lie(
         "config": {} if config is None else config,
         "versions": _versions(),
     }
+    sidecar["model_sha256"] = model_sha256(sidecar)
     json_path.write_text(json.dumps(sidecar, indent=2, sort_keys=True, allow_nan=False) + "\n")
     return eqx_path, json_path
 
 
 def _check(sidecar: Any, json_path: Path) -> tuple[LieStructure, dict]:
     def bad(field, what, v):
-        raise ModelFileError(f"{json_path}: {field}: {what}, got {v!r}")
+        raise ModelFileError(f"{json_path}: {field}: {what}, got {_short(v)}")
 
     if not isinstance(sidecar, dict):
         raise ModelFileError(f"{json_path}: invalid sidecar JSON (top level is not an object)")
@@ -77,7 +86,7 @@ def _check(sidecar: Any, json_path: Path) -> tuple[LieStructure, dict]:
         if key not in sidecar:
             raise ModelFileError(f"{json_path}: invalid sidecar, missing key {key!r}")
     if sidecar["format_version"] != FORMAT_VERSION:
-        raise ModelFileError(f"{json_path}: unsupported format_version {sidecar['format_version']!r}")
+        raise ModelFileError(f"{json_path}: unsupported format_version {_short(sidecar['format_version'])}")
     if sidecar["kind"] != KIND:
         bad(
             "kind",
@@ -101,7 +110,7 @@ def _check(sidecar: Any, json_path: Path) -> tuple[LieStructure, dict]:
         if k.startswith("x_") and (not isinstance(v, list) or len(v) != 6):
             bad(f"scaling.{k}", "must be a list of 6 numbers", v)
         for e in vals:
-            if isinstance(e, bool) or not isinstance(e, (int, float)) or not np.isfinite(e):
+            if not finite_number(e):
                 bad(f"scaling.{k}", "must hold finite numbers", v)
             if k.endswith("_std") and e <= 0:
                 bad(f"scaling.{k}", "must be > 0", v)
@@ -110,6 +119,9 @@ def _check(sidecar: Any, json_path: Path) -> tuple[LieStructure, dict]:
             bad(k, "must be a string", sidecar[k])
     if sidecar.get("config") is not None and not isinstance(sidecar["config"], dict):
         bad("config", "must be an object", sidecar["config"])
+    if "model_sha256" in sidecar and not isinstance(sidecar["model_sha256"], str):
+        bad("model_sha256", "must be a string", sidecar["model_sha256"])
+    check_dtype(sidecar, json_path)
     return LieStructure(**fields), sc
 
 
@@ -121,19 +133,11 @@ def load_lie(path: str | Path) -> LieNetworks:
     eqx_path, json_path = model_paths(path)
     if not eqx_path.is_file():
         raise ModelFileError(f"{eqx_path}: model file missing")
-    if not json_path.is_file():
-        raise ModelFileError(f"{json_path}: sidecar file missing")
-    try:
-        sidecar = json.loads(json_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ModelFileError(f"{json_path}: invalid sidecar JSON ({e})") from e
+    sidecar = read_json(json_path)
     structure, sc = _check(sidecar, json_path)
     if _file_sha256(eqx_path) != sidecar["eqx_sha256"]:
         raise ModelFileError(f"{eqx_path}: sha256 mismatch with {json_path.name} (truncated or corrupt file)")
-    try:
-        np_dtype = jnp.dtype(sidecar["dtype"])
-    except TypeError as e:
-        raise ModelFileError(f"{json_path}: invalid dtype {sidecar['dtype']!r}") from e
+    np_dtype = check_dtype(sidecar, json_path)
     if jnp.zeros((), np_dtype).dtype != np_dtype:
         raise ModelFileError(
             f"{eqx_path}: stored as {np_dtype}, which JAX cannot hold now (enable jax_enable_x64)"
@@ -154,4 +158,5 @@ def load_lie(path: str | Path) -> LieNetworks:
     for k, v in sc.items():
         if not np.allclose(np.asarray(stored[k]), np.asarray(v, dtype=float), rtol=1e-6, atol=0.0):
             raise ModelFileError(f"{json_path}: scaling {k} disagrees with {eqx_path.name}")
+    check_model_sha256(sidecar, json_path)  # last, as in model_io
     return nets

@@ -1,5 +1,6 @@
-"""Hostile data: runs whose metrics overflow (never `ok`), and sweep chunks altered after they
-were written (recomputed, not trusted)."""
+"""Hostile data: runs whose metrics overflow (never `ok`), sweep chunks altered after they were
+written (recomputed, not trusted), and model sidecars that do not match their weights or hold
+values of the wrong kind (one line naming the key and the file, exit 2)."""
 
 import csv
 import json
@@ -157,3 +158,110 @@ def test_tampered_chunk_is_recomputed(sweep_ref, capsys):
         assert f.read() == before
     rows = _csv(out / "sweep.csv")
     assert len(rows) == 8 and {r["status"] for r in rows} == {"ok"}
+
+
+# -- model sidecars ------------------------------------------------------------------------------
+
+MODELS = os.path.join(REPO, "models")
+HUGE = 10**400  # JSON reads it as a Python int; no float holds it
+
+
+def _model_config(tmp_path, model_dir, kind="nnfbl"):
+    return _write(
+        tmp_path / "nn.toml",
+        f'[sim]\nt_final = 0.05\n[[controllers]]\nname = "nn"\nkind = "{kind}"\nmodel_file = "{model_dir}"\n',
+    )
+
+
+def _edited(tmp_path, name, edit):
+    import shutil
+
+    model = tmp_path / "m"
+    shutil.copytree(os.path.join(MODELS, name), model)
+    side = json.loads((model / "model.json").read_text())
+    text = edit(side)
+    (model / "model.json").write_text(text if isinstance(text, str) else json.dumps(side))
+    return model
+
+
+def _refused(capsys, code, *needles):
+    err = capsys.readouterr().err
+    assert code == 2, (code, err[-3000:])
+    assert err.count("\n") == 1 and "Traceback" not in err, err[-3000:]
+    line = err.strip()
+    assert line.startswith("avss: error: controllers.nn.model_file: ") and "model.json" in line, line
+    for n in needles:
+        assert n in line, (n, line)
+    assert len(line) < 400, line  # a 400-digit value is cut short
+    return line
+
+
+@pytest.mark.parametrize(
+    "edit, needles",
+    [
+        # no weight shape depends on the delay: only the hash over structure and weights sees it
+        (lambda s: s["structure"].update(delay=2), ["model_sha256: does not match"]),
+        (
+            lambda s: s["structure"].update(delay=2) or s.pop("model_sha256") and None,
+            ["structure.delay: 2", "identify"],
+        ),
+        (lambda s: s["scaling"].update(y_std=HUGE), ["scaling.y_std: must be a finite number"]),
+        (lambda s: s["scaling"].update(u_mean=-HUGE), ["scaling.u_mean: must be a finite number"]),
+        (lambda s: s["config"].update(Ts_model=HUGE), ["config.Ts_model: must be a finite number"]),
+        (lambda s: s.update(dtype="int32"), ["dtype: must be a floating type", "'int32'"]),
+        (lambda s: s.update(dtype="U3"), ["dtype: must be a floating type", "'U3'"]),
+        (lambda s: s.update(model_sha256=HUGE), ["model_sha256: must be a string"]),
+        (lambda s: s.update(format_version=HUGE), ["unsupported format_version"]),
+        # over Python's 4300 digits: json cannot even read it
+        (lambda s: '{"format_version": ' + "9" * 5000 + "}", ["invalid sidecar JSON"]),
+    ],
+)
+def test_bad_nniol_sidecars(capsys, tmp_path, edit, needles):
+    model = _edited(tmp_path, "table3", edit)
+    code = cli.main(["run", _model_config(tmp_path, model), "--out", str(tmp_path / "o")])
+    _refused(capsys, code, *needles)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "edit, needles",
+    [
+        (lambda s: s["scaling"]["x_std"].__setitem__(1, HUGE), ["scaling.x_std: must hold finite numbers"]),
+        (lambda s: s["scaling"].update(g_std=HUGE), ["scaling.g_std: must hold finite numbers"]),
+        (lambda s: s.update(dtype="int32"), ["dtype: must be a floating type"]),
+        (lambda s: s.update(dtype="U3"), ["dtype: must be a floating type"]),
+        (lambda s: s.update(model_sha256="0" * 64), ["model_sha256: does not match"]),
+    ],
+)
+def test_bad_lie_sidecars(capsys, tmp_path, edit, needles):
+    model = _edited(tmp_path, "lie", edit)
+    code = cli.main(["run", _model_config(tmp_path, model, "nnfbl_continuous"), "--out", str(tmp_path / "o")])
+    _refused(capsys, code, *needles)
+
+
+def test_shipped_models_carry_a_matching_hash():
+    from avss_jax.model_io import model_sha256, read_model
+    from avss_jax.model_io_lie import load_lie
+
+    for name in ("table3", "rich", "npc10", "lie"):
+        with open(os.path.join(MODELS, name, "model.json")) as f:
+            side = json.load(f)
+        assert side["model_sha256"] == model_sha256(side), name
+        (load_lie if name == "lie" else read_model)(os.path.join(MODELS, name))
+
+
+def test_saved_model_round_trips_with_its_hash(tmp_path):
+    """`save_model` writes `model_sha256`; a file written before it existed (none) still loads."""
+    import jax.random as jr
+
+    from avss_jax.model_io import model_sha256, read_model, save_model
+    from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling
+
+    model = NNIOLModel.init(NNIOLStructure(), Scaling(0.0, 1.0, 0.0, 1.0), key=jr.PRNGKey(0))
+    _, json_path = save_model(tmp_path / "m", model, config={"identify": {"delay": 1}})
+    side = json.loads(json_path.read_text())
+    assert side["model_sha256"] == model_sha256(side)
+    read_model(tmp_path / "m")
+    del side["model_sha256"]
+    json_path.write_text(json.dumps(side))
+    read_model(tmp_path / "m")

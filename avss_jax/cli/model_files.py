@@ -29,6 +29,8 @@ def load(kind: str, key: str, path: str):
         from ..model_io import ModelFileError, model_paths
         from ..model_io import read_model as read
 
+    if "\x00" in path:  # no file name holds one (os.stat raises ValueError, not OSError)
+        raise ConfigError(f"{key}: {esc(path)}: a file path cannot hold a NUL character")
     eqx_path, json_path = model_paths(path)
     for p in (path, eqx_path, json_path):
         try:
@@ -71,6 +73,11 @@ def sidecar_Ts_model(meta) -> float | None | str:
     v = meta.get("Ts_model")
     if v is None:
         return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-        return f"config.Ts_model: must be a finite number of seconds > 0, got {v!r}"
+    try:  # a 400-digit integer is too large for a float
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(float(v)) and v > 0
+    except OverflowError:
+        ok = False
+    if not ok:
+        shown = repr(v) if len(repr(v)) <= 60 else repr(v)[:57] + "..."
+        return f"config.Ts_model: must be a finite number of seconds > 0, got {shown}"
     return float(v)
