@@ -117,3 +117,14 @@ def scipy_open_loop(t_eval, p=None, a=0.11, V=30.0, lam=7.5, t_start=1.25, u=0.0
         out[sel] = sol.y.T
         x = solve_ivp(rhs, (lo, hi), x, method="DOP853", rtol=1e-11, atol=1e-13, max_step=1e-3).y[:, -1]
     return out
+
+
+def assert_tables_equal(a, b):
+    """Two Arrow tables with the same schema and the same values, column by column, NaN equal to
+    NaN (`settle_dev` is NaN where a scenario has no settling window, and `pyarrow.Table.equals`
+    counts NaN != NaN)."""
+    assert a.schema == b.schema
+    for name in a.column_names:
+        np.testing.assert_array_equal(
+            a.column(name).to_numpy(zero_copy_only=False), b.column(name).to_numpy(zero_copy_only=False), name
+        )

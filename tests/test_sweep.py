@@ -23,6 +23,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import tomli_w
+from helpers import assert_tables_equal
 
 from avss_jax import cli
 from avss_jax import sweep as S
@@ -238,7 +239,7 @@ def test_killed_then_resumed_equals_uninterrupted(ref, tmp_path, capsys):
     assert "chunk 2/2: stored file not trusted (unreadable" in err
     for f in ("sweep.csv", "summary.json"):
         assert (out / f).read_bytes() == (out1 / f).read_bytes(), f
-    assert pq.read_table(out / "sweep.parquet").equals(pq.read_table(out1 / "sweep.parquet"))
+    assert_tables_equal(pq.read_table(out / "sweep.parquet"), pq.read_table(out1 / "sweep.parquet"))
     info = json.loads((out / "sweep_info.json").read_text())
     assert (info["chunks_reused"], info["chunks_computed"]) == (1, 1)
     # a third run computes nothing and writes the same table

@@ -24,6 +24,7 @@ import time
 import pyarrow.parquet as pq
 import pytest
 import tomli_w
+from helpers import assert_tables_equal
 
 from avss_jax import cli
 from avss_jax.cli.sweep import HEARTBEAT_TIMEOUT_S
@@ -238,7 +239,7 @@ def test_killed_process_ends_the_other_then_resume(cfg, two, tmp_path):
     ref = two[0] / "p0" / "out"
     for f in ("sweep.csv", "summary.json"):
         assert (out / f).read_bytes() == (ref / f).read_bytes(), f
-    assert pq.read_table(out / "sweep.parquet").equals(pq.read_table(ref / "sweep.parquet"))
+    assert_tables_equal(pq.read_table(out / "sweep.parquet"), pq.read_table(ref / "sweep.parquet"))
     info = json.loads((out / "sweep_info.json").read_text())
     assert (info["chunks_reused"], info["chunks_computed"]) == (n2, N_CHUNKS - n2)
 
