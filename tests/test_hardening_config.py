@@ -243,3 +243,26 @@ def test_stale_cleanup_removes_only_dead_runs_with_the_marker(tmp_path):
     # the marker of the run: a regular file holding the tool, its version and a run id
     marker = (out / ".avss").read_text()
     assert marker.startswith("written by avss ") and ", run " in marker and not (out / ".avss").is_symlink()
+
+
+def test_out_that_cannot_be_replaced_is_refused_before_the_work(tmp_path):
+    """An earlier avss output made immutable (`chattr +i`): the run cannot move it aside, so it
+    refuses at once (exit 2, one line) instead of failing after the work, and the folder is
+    untouched."""
+    import shutil
+
+    if shutil.which("chattr") is None:
+        pytest.skip("chattr is not installed")
+    cfg = _write(tmp_path / "cfg" / "c.toml", TINY)
+    out = tmp_path / "out"
+    r = _avss("run", cfg, "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    before = _tree(out)
+    if subprocess.run(["chattr", "+i", str(out)], capture_output=True).returncode != 0:
+        pytest.skip("this file system does not take the immutable flag")
+    try:
+        _refused(_avss("run", cfg, "--out", str(out)), "out: cannot be replaced")
+        assert _tree(out) == before
+        assert sorted(os.listdir(tmp_path)) == ["cfg", "out"]
+    finally:
+        subprocess.run(["chattr", "-i", str(out)], capture_output=True)

@@ -339,13 +339,27 @@ def _probe_writable(folder: str, out: str) -> None:
         raise UserError(f"{esc(out)}: cannot write in {esc(folder)} ({esc(e.strerror or e)})") from None
 
 
+def _probe_replaceable(path: str, out: str) -> None:
+    """Refuse (`UserError` naming `out`) an existing output folder that `AtomicDir` could not
+    move aside when it replaces it (an immutable folder, a mount point): the probe renames it
+    beside itself and back, signals held, so the refusal comes before the work, not after it."""
+    probe = os.path.join(os.path.dirname(path), f"{TMP_PREFIX}{os.getpid()}-probe-move")
+    with _signals_held():
+        try:
+            os.rename(path, probe)
+        except OSError as e:
+            raise UserError(f"{esc(out)}: cannot be replaced ({esc(e.strerror or e)})") from None
+        os.rename(probe, path)
+
+
 def check_out(out: str) -> str:
     """Check an `--out` folder before any work; raises `UserError` (one line, naming it).
 
     Refused: an empty path; a path component longer than a file name can be; a name starting
     with `.avss-tmp-` (avss's temporary folders); an existing file; a path under a file; a broken
     symbolic link; a location that cannot be written; a non-empty folder without avss's `.avss`
-    marker file (`has_marker`: not written by avss). Accepted folders are replaced as a whole by
+    marker file (`has_marker`: not written by avss); a folder that cannot be moved aside
+    (`_probe_replaceable`). Accepted folders are replaced as a whole by
     `AtomicDir`. Also removes stale temporary folders beside it. **Returns:** the resolved path.
     """
     if not out or not out.strip():
@@ -368,6 +382,7 @@ def check_out(out: str) -> str:
                 "of avss's); choose another --out or remove it"
             )
         _probe_writable(os.path.dirname(path), out)
+        _probe_replaceable(path, out)
     else:
         anc = os.path.dirname(path)
         while not os.path.exists(anc):
