@@ -68,6 +68,25 @@ def test_huge_gain_is_a_nonfinite_failure(tmp_path):
     assert m["open"]["status"] == "ok" and m["open"]["k_fail"] == 200
 
 
+
+def test_unguarded_nnfbl_is_not_reported_ok(tmp_path):
+    """The paper's NNFBL (Table 3 model) with its guards off (no floor on |g|, no saturation):
+    its input grows until J's sum overflows while the state is still finite. The run is a
+    failure (`nonfinite`), not `ok` with J = null."""
+    model = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "models", "table3")
+    cfg = _write(
+        tmp_path / "nnfbl.toml",
+        "[sim]\nt_final = 2.0\ntravel_limit = 1e9\n[ensemble]\nn = 0\n[[controllers]]\n"
+        f'name = "nnfbl"\nkind = "nnfbl"\nmodel_file = "{model}"\npoles = [-60.0, -69.0]\n'
+        'poles_domain = "continuous"\ng_floor = 0.0\nsaturate = false\n',
+    )
+    r = _avss("run", cfg, "--out", str(tmp_path / "out"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    with open(tmp_path / "out" / "metrics.json") as f:
+        m = json.load(f)["nnfbl"]
+    assert m["status"] != "ok" and m["meets_requirements"] is False, m
+    assert m["J"] is not None and m["k_fail"] < 2000, m
+
 def test_nonfinite_from():
     n = 6
     fine = (jnp.ones(n), jnp.full(n, 2.0))
