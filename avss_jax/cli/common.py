@@ -326,7 +326,7 @@ class AtomicDir:
                 os.replace(os.path.join(root, f), os.path.join(dest, f))
 
 
-def _probe_writable(folder: str, out: str) -> None:
+def probe_writable(folder: str, out: str) -> None:
     """Refuse (`UserError` naming `out`) unless a folder can be created in `folder`. `os.access`
     alone is not enough: it says yes to root for any mode bits and knows nothing of read-only
     mounts, so the probe creates and removes a folder."""
@@ -352,16 +352,14 @@ def _probe_replaceable(path: str, out: str) -> None:
         os.rename(probe, path)
 
 
-def check_out(out: str) -> str:
-    """Check an `--out` folder before any work; raises `UserError` (one line, naming it).
+def out_path(out: str) -> tuple[str, list[str] | None, str]:
+    """The checks every command's `--out` gets, before any work (`UserError`, one line naming
+    it): an empty path, a broken symbolic link, a path component longer than a file name can
+    be, a name starting with `.avss-tmp-` (avss's temporary folders), an existing file, an
+    unreadable folder, a path under a file.
 
-    Refused: an empty path; a path component longer than a file name can be; a name starting
-    with `.avss-tmp-` (avss's temporary folders); an existing file; a path under a file; a broken
-    symbolic link; a location that cannot be written; a non-empty folder without avss's `.avss`
-    marker file (`has_marker`: not written by avss); a folder that cannot be moved aside
-    (`_probe_replaceable`). Accepted folders are replaced as a whole by
-    `AtomicDir`. Also removes stale temporary folders beside it. **Returns:** the resolved path.
-    """
+    **Returns:** `(path, names, parent)`: the resolved path, the names in it if it is an existing
+    folder (else None), and the nearest existing folder that holds it."""
     if not out or not out.strip():
         raise UserError("--out: empty path (name an output folder)")
     shown = esc(out)
@@ -376,20 +374,35 @@ def check_out(out: str) -> str:
             names = os.listdir(path)
         except OSError as e:
             raise UserError(f"{shown}: cannot read the folder ({esc(e.strerror or e)})") from None
+        return path, names, os.path.dirname(path)
+    anc = os.path.dirname(path)
+    while not os.path.exists(anc):
+        anc = os.path.dirname(anc)
+    if not os.path.isdir(anc):
+        raise UserError(f"{shown}: {esc(anc)} is a file, not a folder")
+    return path, None, anc
+
+
+def check_out(out: str) -> str:
+    """Check the `--out` folder of `avss run`, `identify` and `tune` before any work; raises
+    `UserError` (one line, naming it).
+
+    Refused: what `out_path` refuses; a location that cannot be written; a non-empty folder
+    without avss's `.avss` marker file (`has_marker`: not written by avss); a folder that cannot
+    be moved aside (`_probe_replaceable`). Accepted folders are replaced as a whole by
+    `AtomicDir`. Also removes stale temporary folders beside it. **Returns:** the resolved path.
+    """
+    path, names, parent = out_path(out)
+    if names is not None:
         if names and not has_marker(path):
             raise UserError(
-                f"{shown}: a non-empty folder that avss did not write (no {MARKER} marker file "
+                f"{esc(out)}: a non-empty folder that avss did not write (no {MARKER} marker file "
                 "of avss's); choose another --out or remove it"
             )
-        _probe_writable(os.path.dirname(path), out)
+        probe_writable(parent, out)
         _probe_replaceable(path, out)
     else:
-        anc = os.path.dirname(path)
-        while not os.path.exists(anc):
-            anc = os.path.dirname(anc)
-        if not os.path.isdir(anc):
-            raise UserError(f"{shown}: {esc(anc)} is a file, not a folder")
-        _probe_writable(anc, out)
+        probe_writable(parent, out)
     if os.path.isdir(os.path.dirname(path)):
         clean_stale(os.path.dirname(path))
     _CHECKED.add(path)

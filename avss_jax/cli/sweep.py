@@ -74,7 +74,8 @@ import traceback
 
 import numpy as np
 
-from .common import UserError, add_config_args, read_config, write_toml
+from ..schema import esc
+from .common import UserError, add_config_args, out_path, probe_writable, read_config, write_toml
 
 # Passed to `jax.distributed.initialize` (its defaults in jax 0.10.2: 300, 100, 300 s).
 INIT_TIMEOUT_S = 300  # every process must have connected by then (staggered job starts)
@@ -140,40 +141,21 @@ def _log(msg):
 
 
 def check_out(out: str) -> str:
-    """Check `--out` before any work (no file is created); raises `UserError` naming it.
-
-    Refused: an empty path, an existing file, a path under a file, a location that cannot be
-    written (`os.access`; root passes it, so the lock file's creation in `SweepLock` is the
-    write probe), and a non-empty folder that `avss sweep` did not write (neither
-    `chunks/spec.json` nor the lock file). **Returns:** the absolute path.
+    """Check `--out` before any work; raises `UserError` naming it. Refused: what
+    `cli.common.out_path` refuses, a location that cannot be written (a probe folder is created
+    and removed), and a non-empty folder that `avss sweep` did not write (neither
+    `chunks/spec.json` nor the lock file): a sweep resumes in its folder, it never replaces one.
+    **Returns:** the resolved path.
     """
-    if not out or not out.strip():
-        raise UserError("--out: empty path (name an output folder)")
-    path = os.path.abspath(out)
-    if os.path.lexists(path) and not os.path.exists(path):
-        raise UserError(f"{out}: a broken symbolic link")
-    if os.path.exists(path):
-        if not os.path.isdir(path):
-            raise UserError(f"{out}: exists and is not a folder")
-        try:
-            names = set(os.listdir(path))
-        except OSError as e:
-            raise UserError(f"{out}: cannot read the folder ({e.strerror or e})") from None
+    path, names, parent = out_path(out)
+    if names:
         ours = LOCK_NAME in names or os.path.isfile(os.path.join(path, "chunks", "spec.json"))
-        if names and not ours:
+        if not ours:
             raise UserError(
-                f"{out}: a non-empty folder that avss sweep did not write (no chunks/spec.json); "
+                f"{esc(out)}: a non-empty folder that avss sweep did not write (no chunks/spec.json); "
                 "choose another --out"
             )
-        where = path
-    else:
-        where = os.path.dirname(path)
-        while not os.path.lexists(where):
-            where = os.path.dirname(where)
-        if not os.path.isdir(where):
-            raise UserError(f"{out}: {where} is a file, not a folder")
-    if not os.access(where, os.W_OK | os.X_OK):
-        raise UserError(f"{out}: cannot write in {where} (permission denied)")
+    probe_writable(path if names is not None else parent, out)
     return path
 
 
