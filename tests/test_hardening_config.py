@@ -266,3 +266,15 @@ def test_out_that_cannot_be_replaced_is_refused_before_the_work(tmp_path):
         assert sorted(os.listdir(tmp_path)) == ["cfg", "out"]
     finally:
         subprocess.run(["chattr", "-i", str(out)], capture_output=True)
+
+
+def test_out_with_a_newline_is_reported_on_one_line(tmp_path):
+    """A run into a folder whose name holds a newline works, and its report names the folder on
+    one line, escaped (`avss_jax.schema.esc`), as every message does."""
+    cfg = _write(tmp_path / "cfg" / "c.toml", TINY)
+    out = tmp_path / "my\nresults"
+    r = _avss("run", cfg, "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert out.is_dir()
+    wrote = [line for line in r.stdout.splitlines() if "wrote" in line]
+    assert len(wrote) == 1 and "my\\nresults" in wrote[0], r.stdout

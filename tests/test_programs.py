@@ -141,7 +141,7 @@ def test_avss_run_warm_is_the_in_process_run(tmp_path, capsys):
     assert 3 + 2 * 5 >= MIN_AXES
     assert cli.main(["run", str(cfg), "--out", str(tmp_path / "here")]) == 0
     want = _digests(tmp_path / "here")
-    assert len(want) == 3 + 3 + 5
+    assert len(want) == 3 + 4 + 5  # road, travel, control and (with the ensemble) chaos; 5 travels
     env = {k: v for k, v in os.environ.items() if not k.startswith(("XLA_FLAGS", "AVSS_", "JAX_"))}
     env.update(XDG_CACHE_HOME=str(tmp_path / "cache"), AVSS_HOST_DEVICES="1")
     lines = []

@@ -38,6 +38,7 @@ import time
 
 import numpy as np
 
+from ..schema import esc
 from .common import AtomicDir, UserError, add_config_args, read_config, to_jsonable
 
 
@@ -140,7 +141,7 @@ def run(args) -> int:
 
             write_identify_figures(os.path.join(tmp, "figures"), out)
     print(
-        f"[avss identify] wrote {args.out}/ (model.eqx, model.json, identification.json"
+        f"[avss identify] wrote {esc(args.out)}/ (model.eqx, model.json, identification.json"
         f"{'' if args.no_figures else ', figures/'})"
     )
     return 0

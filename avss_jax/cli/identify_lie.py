@@ -30,6 +30,7 @@ import time
 
 import numpy as np
 
+from ..schema import esc
 from .common import AtomicDir, UserError
 
 
@@ -116,5 +117,5 @@ def run_lie(args, cfg: dict) -> int:
         )
         with open(os.path.join(tmp, "identification.json"), "w") as f:
             json.dump(summary, f, indent=2)
-    print(f"[avss identify] wrote {args.out}/ (model.eqx, model.json, identification.json)")
+    print(f"[avss identify] wrote {esc(args.out)}/ (model.eqx, model.json, identification.json)")
     return 0

@@ -10,6 +10,7 @@ from functools import partial
 
 import numpy as np
 
+from ..schema import esc
 from .common import AtomicDir, add_config_args, metrics_to_json, read_config, to_jsonable, write_toml
 
 
@@ -185,7 +186,8 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
             write_run_figures(*figures)
     if programs is not None:
         print(f"[avss run] {programs.describe()}")
-    print(f"[avss run] wrote {args.out}/ (config.toml, trajectories.npz, metrics.json, table4.md, figures/)")
+    files = "config.toml, trajectories.npz, metrics.json, table4.md, figures/"
+    print(f"[avss run] wrote {esc(args.out)}/ ({files})")
     return 0
 
 

@@ -720,5 +720,5 @@ def _chunks(args, cfg, plan, store, stored, done, out, n_proc, me) -> int:
             f"{name:>12s}: J median {p50}, worst {worst}; meets requirements "
             f"{d['n_meets_requirements']}/{d['n']}; failures: {fails}"
         )
-    print(f"[avss sweep] wrote {args.out}/ (sweep.csv, sweep.parquet, summary.json, figures/)")
+    print(f"[avss sweep] wrote {esc(args.out)}/ (sweep.csv, sweep.parquet, summary.json, figures/)")
     return 0

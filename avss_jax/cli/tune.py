@@ -38,7 +38,7 @@ import time
 import numpy as np
 
 from ..config import ConfigError
-from ..schema import construct, keys_of, read
+from ..schema import construct, esc, keys_of, read
 from .common import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
 
 
@@ -299,7 +299,7 @@ def run(args) -> int:
         f"[avss tune] selected iteration {res.best_iteration} of {len(res.history) - 1} "
         f"({selection['rule']}; stopped: {res.stopped})"
     )
-    print(f"[avss tune] wrote {args.out}/ (tuned.toml, history.csv, metrics.json, figures/)")
+    print(f"[avss tune] wrote {esc(args.out)}/ (tuned.toml, history.csv, metrics.json, figures/)")
     return 0
 
 
