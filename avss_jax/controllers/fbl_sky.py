@@ -40,8 +40,6 @@ road-induced bounce, saturated or not, is damped by `sky`.
 
 from __future__ import annotations
 
-from typing import ClassVar
-
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -168,8 +166,6 @@ class SkyFBLConfig(AbstractFBLConfig):
 class TwoDOFFBLConfig(SkyFBLConfig):
     """Config kind `fbl_2dof`: the keys of `fbl_sky` plus `sky_ref` (s) and `aw_rate` (m/s), the
     two-degree-of-freedom law of the module docstring."""
-
-    SWEEP_PATHS: ClassVar[dict[str, str]] = {"prefilter_pole": "prefilter.pole"}
 
     sky_ref: float = SkyFBL.sky_ref
     aw_rate: float = SkyFBL.aw_rate
