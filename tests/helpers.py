@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import jax
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -128,3 +130,17 @@ def assert_tables_equal(a, b):
         np.testing.assert_array_equal(
             a.column(name).to_numpy(zero_copy_only=False), b.column(name).to_numpy(zero_copy_only=False), name
         )
+
+
+def file_tree(folder):
+    """Every file (path -> bytes) and folder (path -> None) under `folder`, hidden ones too: what
+    a test compares before and after a run to show that nothing of the user's changed."""
+    out = {}
+    for root, dirs, files in os.walk(folder):
+        for d in dirs:
+            out[os.path.relpath(os.path.join(root, d), folder)] = None
+        for f in files:
+            p = os.path.join(root, f)
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, folder)] = fh.read()
+    return out

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import pytest
+from helpers import file_tree
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OPEN = os.path.join(REPO, "configs", "open_loop.toml")
@@ -38,19 +39,6 @@ def _write(path, text):
     with open(path, "w") as f:
         f.write(text)
     return str(path)
-
-
-def _tree(folder):
-    """Every file (path -> bytes) and folder (path -> None) under `folder`, hidden ones too."""
-    out = {}
-    for root, dirs, files in os.walk(folder):
-        for d in dirs:
-            out[os.path.relpath(os.path.join(root, d), folder)] = None
-        for f in files:
-            p = os.path.join(root, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, folder)] = fh.read()
-    return out
 
 
 def _dead_pid():
@@ -160,7 +148,7 @@ def test_control_characters_in_keys_and_paths_are_escaped(tmp_path):
     mine.mkdir()
     (mine / "notes.txt").write_text("mine")
     _refused(_avss("run", cfg, "--out", str(mine)), "my\\nresults: a non-empty folder")
-    assert _tree(mine) == {"notes.txt": b"mine"}
+    assert file_tree(mine) == {"notes.txt": b"mine"}
     assert sorted(os.listdir(tmp_path)) == ["cfg", "my\nresults"]
 
 
@@ -198,16 +186,16 @@ def test_folder_with_a_dot_avss_that_avss_did_not_write_is_refused(tmp_path):
     (proj / ".avss").mkdir(parents=True)  # a folder named like the marker
     (proj / ".avss" / "settings").write_text("mine")
     (proj / "data.csv").write_text("1,2,3\n")
-    before = _tree(proj)
+    before = file_tree(proj)
     _refused(_avss("run", cfg, "--out", str(proj)), "proj: a non-empty folder that avss did not write")
-    assert _tree(proj) == before
+    assert file_tree(proj) == before
     # a marker file whose content avss did not write
     other = tmp_path / "other"
     other.mkdir()
     (other / ".avss").write_text("my own notes\n")
     (other / "data.csv").write_text("4,5,6\n")
     _refused(_avss("run", cfg, "--out", str(other)), "other: a non-empty folder that avss did not write")
-    assert _tree(other) == {".avss": b"my own notes\n", "data.csv": b"4,5,6\n"}
+    assert file_tree(other) == {".avss": b"my own notes\n", "data.csv": b"4,5,6\n"}
 
 
 def test_out_named_like_a_temporary_folder_is_refused(tmp_path):
@@ -228,7 +216,7 @@ def test_stale_cleanup_removes_only_dead_runs_with_the_marker(tmp_path):
     for name, text in mine.items():
         _write(tmp_path / name / "notes.txt", text)
     (tmp_path / f".avss-tmp-{dead}-fake" / ".avss").mkdir()
-    before = _tree(tmp_path)
+    before = file_tree(tmp_path)
     # what a run killed by SIGKILL leaves: its marker is written first
     stale = tmp_path / f".avss-tmp-{dead}-abcd1234"
     stale.mkdir()
@@ -238,7 +226,7 @@ def test_stale_cleanup_removes_only_dead_runs_with_the_marker(tmp_path):
     r = _avss("run", cfg, "--out", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     assert not stale.exists()
-    after = _tree(tmp_path)
+    after = file_tree(tmp_path)
     assert {k: v for k, v in after.items() if not k.startswith("o")} == before
     # the marker of the run: a regular file holding the tool, its version and a run id
     marker = (out / ".avss").read_text()
@@ -257,12 +245,12 @@ def test_out_that_cannot_be_replaced_is_refused_before_the_work(tmp_path):
     out = tmp_path / "out"
     r = _avss("run", cfg, "--out", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
-    before = _tree(out)
+    before = file_tree(out)
     if subprocess.run(["chattr", "+i", str(out)], capture_output=True).returncode != 0:
         pytest.skip("this file system does not take the immutable flag")
     try:
         _refused(_avss("run", cfg, "--out", str(out)), "out: cannot be replaced")
-        assert _tree(out) == before
+        assert file_tree(out) == before
         assert sorted(os.listdir(tmp_path)) == ["cfg", "out"]
     finally:
         subprocess.run(["chattr", "-i", str(out)], capture_output=True)

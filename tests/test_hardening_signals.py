@@ -3,7 +3,6 @@
 line on stderr, no traceback and no "Exception ignored", and an earlier output folder is left
 as it was. The first signal decides; later ones are ignored (avss_jax/_entry.py)."""
 
-import hashlib
 import os
 import shutil
 import signal
@@ -12,6 +11,7 @@ import sys
 import time
 
 import pytest
+from helpers import file_tree
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OPEN = os.path.join(REPO, "configs", "open_loop.toml")
@@ -28,19 +28,6 @@ SHORT = ["--set", "sim.t_final=0.2", "--set", "ensemble.n=0"]
 SIGNALLED = ["run", PAPER, *SHORT]
 COLD = dict(os.environ, AVSS_JAX_CACHE="0")
 LINE = {signal.SIGINT: "avss: interrupted", signal.SIGTERM: "avss: terminated (SIGTERM)"}
-
-
-def _digest(folder):
-    """Every file and folder under `folder` (hidden ones too): path -> sha256 of its bytes."""
-    out = {}
-    for root, dirs, files in os.walk(folder):
-        for d in dirs:
-            out[os.path.relpath(os.path.join(root, d), folder)] = None
-        for f in files:
-            p = os.path.join(root, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, folder)] = hashlib.sha256(fh.read()).hexdigest()
-    return out
 
 
 def _interpreter_start() -> float:
@@ -85,7 +72,7 @@ def earlier(tmp_path_factory):
         [AVSS, "run", OPEN, "--out", str(out), *SHORT], cwd=REPO, capture_output=True, text=True, timeout=300
     )
     assert r.returncode == 0, r.stderr[-3000:]
-    return parent, out, _digest(out)
+    return parent, out, file_tree(out)
 
 
 def test_signals_across_start_up(earlier):
@@ -98,7 +85,7 @@ def test_signals_across_start_up(earlier):
         code, err = _signalled([AVSS, *SIGNALLED, "--out", str(out)], [(base + at, sig)])
         assert code == 128 + sig, (at, sig, code, err[-3000:])
         _one_line(err, sig)
-        assert _digest(out) == before, at
+        assert file_tree(out) == before, at
         assert sorted(os.listdir(parent)) == ["out"], (at, os.listdir(parent))
 
 
@@ -111,7 +98,7 @@ def test_sigterm_then_sigint_exits_143(earlier):
         code, err = _signalled([AVSS, *SIGNALLED, "--out", str(out)], plan)
         assert code == 143, (at, code, err[-3000:])
         _one_line(err, signal.SIGTERM)
-        assert _digest(out) == before
+        assert file_tree(out) == before
         assert sorted(os.listdir(parent)) == ["out"]
 
 
@@ -124,7 +111,7 @@ def test_python_m_avss_jax_cli(earlier):
     code, err = _signalled([sys.executable, "-m", "avss_jax.cli", *SIGNALLED, "--out", str(out)], plan)
     assert code == 130, (code, err[-3000:])
     _one_line(err, signal.SIGINT)
-    assert _digest(out) == before
+    assert file_tree(out) == before
 
 
 def test_signal_during_the_work(earlier):
@@ -149,7 +136,7 @@ def test_signal_during_the_work(earlier):
     _, err = p.communicate(timeout=120)
     assert p.returncode == 143, (p.returncode, err[-3000:])
     _one_line(err, signal.SIGTERM)
-    assert _digest(out) == before
+    assert file_tree(out) == before
     assert sorted(os.listdir(parent)) == ["out"]
 
 
