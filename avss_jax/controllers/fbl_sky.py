@@ -78,9 +78,9 @@ def sky_lie_derivatives(x, model: PlantParams, sky, w=0.0):
 class SkyFBL(AbstractController):
     """Exact FBL of `h = y - sky v_cm` (config kind `fbl_sky`), or with `two_dof` of `h = y - sky
     (v_cm - v*)` tracking `r_f + sky_ref v*` (config kind `fbl_2dof`; module docstring). Fields,
-    guards (`Lg Lf^3 h` vanishes near the supply pressure) and `soft` as `FBL` (eqs (38), (41)), plus
-    `sky` (s, >= 0; 0 is `FBL`)
-    and, for `two_dof`, `sky_ref` (s, >= 0) and `aw_rate` (m/s, > 0)."""
+    guards (`Lg Lf^3 h` vanishes near the supply pressure) and `soft` as `FBL` (eqs (38), (41)),
+    plus `sky` (s, >= 0; 0 is `FBL`) and, for `two_dof`, `sky_ref` (s, >= 0) and `aw_rate` (m/s,
+    > 0)."""
 
     model: PlantParams
     poles_re: Float[Array, " 4"]
