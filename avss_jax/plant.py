@@ -3,15 +3,18 @@
 State `x = [x1, x2, x3, x4, x5, x6]`: body and wheel displacement (m), body and wheel velocity
 (m/s), actuator pressure drop (Pa), spool displacement (m). Output `y = h(x) = x2 - x1`, eq (7).
 
-Choices made on purpose (see MODEL-NOTES):
+Choices made on purpose (`docs/model.md` states each one and its reason):
 
-1. **Sign.** The paper prints `-A x5` on the body and `+A x5` on the wheel; together with eq (3)
-   that is positive feedback (an eigenvalue at +363 rad/s). We use the consistent sign of the
-   source model (Fialho & Balas 2002): `+A x5` on the body, `-A x5` on the wheel, eq (3) as printed.
-2. **Phi** is the orifice-law product `sgn(Ps - sgn(x6) x5) * sqrt(|Ps - sgn(x6) x5|)`, not the
-   printed sum `phi1 + phi2`.
-3. **Valve.** eq (4) becomes `dx6/dt = (clip(Kv u, ±x6_max) - x6) / tau` (`PlantParams`).
-4. **Smoothing.** With `eps_v, eps_x6, eps_p > 0` the non-smooth terms are replaced by
+1. **Sign** (`docs/model.md#actuator-sign`). The paper prints `-A x5` on the body and `+A x5` on
+   the wheel; together with eq (3) that is positive feedback (an eigenvalue at +363 rad/s). We use
+   the consistent sign of the source model (Fialho & Balas 2002): `+A x5` on the body, `-A x5` on
+   the wheel, eq (3) as printed.
+2. **Phi** (`docs/model.md#phi-product`) is the orifice-law product
+   `sgn(Ps - sgn(x6) x5) * sqrt(|Ps - sgn(x6) x5|)`, not the printed sum `phi1 + phi2`.
+3. **Valve** (`docs/model.md#valve-range`). eq (4) becomes
+   `dx6/dt = (clip(Kv u, ±x6_max) - x6) / tau` (`PlantParams`).
+4. **Smoothing** (`docs/model.md#smoothing`). With `eps_v, eps_x6, eps_p > 0` the non-smooth
+   terms are replaced by
    - `|v|`            -> `sqrt(v^2 + eps_v^2) - eps_v`,
    - `sgn(v) sqrt|v|` -> `v / (v^2 + eps_v^2)^(1/4)`,
    - `sgn(x6)`        -> `tanh(x6 / eps_x6)`,
@@ -64,7 +67,7 @@ def _reciprocal(w: Array) -> Array:
 
     XLA rewrites `a / sqrt(b)` to `a * rsqrt(b)`, and its CPU code for an f64 `rsqrt` is a
     scalar call per element (`1 / sqrt`, the same bits) that LLVM cannot vectorise, so every
-    loop around it ran scalar (issue 15; without it, the batch loop's kernels use AVX2 where
+    loop around it ran scalar (without it, the batch loop's kernels use AVX2 where
     the instruction set allows it, `AVSS_XLA_ISA=native`; under the default SSE4.2 cap LLVM
     still keeps their f64 `sqrt` scalar, `benchmarks/profile_isa.py`). The inner `abs` (an
     identity for `w > 0`) hides the `sqrt` from that rewrite, the outer one the `1 / w` from
@@ -105,8 +108,8 @@ def _inverse_sqrt(r: Array) -> Array:
 def smooth_sign(v: Array, eps: Array) -> Array:
     """`sgn(v)` for eps = 0, else `tanh(v / eps)`. A `lax.cond` on `eps > 0` rather than a
     `where` of both: the exact plant (eps = 0) then skips the `tanh`, once per vector-field call
-    (one PID trajectory ~20 % faster, issue 15; the same bits). Under `vmap` over `eps` it is a
-    `select` of both, as the `where` was."""
+    (a visible share of an exact-plant trajectory's time; the same bits). Under `vmap` over `eps`
+    it is a `select` of both, as the `where` was."""
     safe = jnp.where(eps > 0, eps, 1.0)
     return jax.lax.cond(eps > 0, lambda: jnp.tanh(v / safe), lambda: jnp.sign(v))
 
@@ -164,7 +167,7 @@ def _drift_terms(x, p: PlantParams):
         x4,
         (susp + act) / p.ms,
         (-susp - act - p.kt * x2) / p.mu,
-        # `bypass` (issue 17, `PlantParams`): an open bypass lets no pressure difference build.
+        # `bypass` (`PlantParams`): an open bypass lets no pressure difference build.
         (1.0 - p.bypass) * (p.gamma * phi * x6 - p.beta * x5 - p.alpha * p.A * (x3 - x4)),
         -x6 / p.tau,
     ]

@@ -58,7 +58,7 @@ class AbstractController(eqx.Module):
 
     def acting_on(self, plant: PlantParams) -> PlantParams:
         """The plant this controller runs: `plant` itself, unless the controller changes the
-        hardware (`Passive` opens the actuator's bypass, issue 17). The simulator applies it."""
+        hardware (`Passive` opens the actuator's bypass). The simulator applies it."""
         return plant
 
 

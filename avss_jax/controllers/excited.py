@@ -1,4 +1,4 @@
-"""The excitation controller of identification data generation (issue 4, Table 3's records)."""
+"""The excitation controller of identification data generation (Table 3's records)."""
 
 from __future__ import annotations
 

@@ -158,7 +158,7 @@ class FBL(AbstractController):
     `u = (nu - Lf^4 h) / (Lg Lf^3 h)`, `nu = r'''' - a3 e''' - a2 e'' - a1 e' - a0 e`, where
     `e^(i) = Lf^i h - r^(i)` (eq (40)), `s^4 + a3 s^3 + a2 s^2 + a1 s + a0 = prod (s - p_i)` over
     the configured `poles` (eqs (37), (42)), and `r^(i)` come from the reference `prefilter`.
-    The Lie derivatives come from autodiff of the (smoothed) design `model`.
+    The Lie derivatives are those of the (smoothed) design `model`, in closed form (`lie_terms`).
 
     Guards (MODEL-NOTES 5): `Lg Lf^3 h` goes to 0 as `|x5| -> Ps`, the actuator's force limit.
     - `g_floor` (>= 0): `|Lg Lf^3 h|` is floored at `g_floor` times its value at the origin

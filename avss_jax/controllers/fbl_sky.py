@@ -1,4 +1,4 @@
-"""FBL of travel with a skyhook term on the car's vertical momentum (issue 17).
+"""FBL of travel with a skyhook term on the car's vertical momentum.
 
 Exact FBL of the travel `y` (eqs (19)-(42)) leaves zero dynamics that are the whole car bouncing on
 its tyre, `(ms + mu) x1'' = -kt (x1 + y)`, undamped (README). This controller linearises the

@@ -174,7 +174,7 @@ def am_coefficients(poles, domain: str, T_model: float) -> np.ndarray:
     return np.asarray(_char_poly_jit(jnp.asarray(z)))
 
 
-# one compiled call at build, not ~20 eager operations (each a dispatch of its own; issue 15)
+# one compiled call at build, not ~20 eager operations (each a dispatch of its own)
 _char_poly_jit = jax.jit(char_poly)
 
 

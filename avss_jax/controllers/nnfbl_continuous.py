@@ -1,4 +1,4 @@
-"""NN feedback linearisation of the continuous plant (Yesildirek & Lewis 1995; issue 12).
+"""NN feedback linearisation of the continuous plant (Yesildirek & Lewis 1995).
 
 The exact FBL law of eqs (38), (41) (`avss_jax.controllers.fbl.FBL`) with the two model terms
 replaced by the networks of `avss_jax.nn_lie`:
@@ -8,9 +8,9 @@ replaced by the networks of `avss_jax.nn_lie`:
 with `F~ ~ Lf^4 h`, `G~ ~ Lg Lf^3 h`. The output derivatives `y, y', y'', y'''` are taken as
 measured, as Yesildirek & Lewis assume (their state is the output and its derivatives); here
 they are `Lf^i h(x)`, i = 0..3, of the smoothed design model, i.e. what an exact differentiator
-of the travel would give. The guards are the exact FBL's (MODEL-NOTES 5): the 4th-order
-reference prefilter, a floor on `|G~|` at `g_floor` times `|G~(0)|` and the saturation at
-`u_max`, both counted (`n_g_floor`, `n_saturated`).
+of the travel would give. The guards are the exact FBL's (`docs/model.md#fbl-guards`): the
+4th-order reference prefilter, a floor on `|G~|` at `g_floor` times `|G~(0)|` and the saturation
+at `u_max`, both counted (`n_g_floor`, `n_saturated`).
 """
 
 from __future__ import annotations

@@ -228,7 +228,7 @@ class NPC(AbstractController):
         # The sample index from `t` (the simulator's scan input, never batched by a sweep) rather
         # than from the carried counter (batched under vmap with the rest of the state): the
         # `cond` then stays a branch under vmap and the solve runs at model instants only, not a
-        # `select` that solves at every sample (measured 20x the cost of a batch).
+        # `select` that solves at every sample, `hold` times as often.
         n = jnp.round(jnp.asarray(t) * self.hold / self.T_model).astype(int)
         due = n % self.hold == 0
 

@@ -1,4 +1,4 @@
-"""The passive baseline (issue 17): the same car with the actuator out of the load path."""
+"""The passive baseline: the same car with the actuator out of the load path."""
 
 from __future__ import annotations
 

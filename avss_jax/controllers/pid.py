@@ -21,9 +21,9 @@ class PID(AbstractController):
     `u = direction Kp (e_f + I)`. This matches `scipy.signal.cont2discrete(..., "bilinear")` of
     eq (18) exactly (tested).
 
-    - `direction`: the plant's input sign. Under the consistent actuator sign (MODEL-NOTES 1) a
-      positive `u` makes the travel negative, so the loop needs `direction = -1` (reverse acting)
-      for `e = y_ref - y` to give negative feedback.
+    - `direction`: the plant's input sign. Under the consistent actuator sign
+      (`docs/model.md#actuator-sign`) a positive `u` makes the travel negative, so the loop needs
+      `direction = -1` (reverse acting) for `e = y_ref - y` to give negative feedback.
     - Saturation at `±u_max` with clamping anti-windup: the integrator holds while the output is
       saturated and the error drives it further into saturation. Saturated samples are counted.
     """
