@@ -1,4 +1,4 @@
-"""The closed loop for batches: metrics computed online, no trajectory stored (issue 15).
+"""The closed loop for batches: metrics computed online, no trajectory stored.
 
 `simulate` returns the whole trajectory (`x`, `y`, `u` at every sample) and `compute_metrics`
 reduces it afterwards; under `vmap` over a batch that is 8 stores per trajectory and sample, and
@@ -296,9 +296,9 @@ def batch_metrics(
         u_ok = jnp.isfinite(u)
         u_applied = jnp.where(alive & u_ok, u, 0.0)
         # Through a `cond` (`k >= 0`, always true): XLA cannot fuse across it, so the input is
-        # computed once. Otherwise XLA fuses the controller's arithmetic (for the FBL, ~140 ops
-        # of its Lie-derivative jvps) into each of the four RK4 stages' kernels (profiled;
-        # `optimization_barrier` does not stop it): FBL batch 1024 +25 % traj/s, J bit-identical.
+        # computed once. Otherwise XLA fuses the controller's arithmetic (for the FBL, its
+        # closed-form Lie derivatives) into each of the four RK4 stages' kernels and computes it
+        # four times per sample (`optimization_barrier` does not stop that). J is bit-identical.
         u_applied = jax.lax.cond(k >= 0, lambda a: a, lambda a: a * 0.0, u_applied)
         x_next = rk4(t, x, u_applied)
         err = ((y - r) / settings.y_max) ** 2 + (u_applied / settings.u_max) ** 2

@@ -1,4 +1,5 @@
-"""The classic 4th-order Runge-Kutta method for diffrax (`Simulator.solver = "rk4"`)."""
+"""The classic 4th-order Runge-Kutta method for diffrax (`Simulator.solver = "rk4_diffrax"`; the
+default `"rk4"` is the same tableau written out in `simulate._advance`)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,13 @@
-"""The sampled closed loop: controller at `Ts` with zero-order hold, plant integrated by diffrax.
+"""The sampled closed loop: controller at `Ts` with zero-order hold, plant integrated by a
+hand-inlined RK4 (the default) or by a diffrax solver.
 
 The whole 5 s loop is one `lax.scan` over samples. Inside a sample the input is constant, and the
-plant is advanced either by `n_sub` fixed steps of a diffrax solver (`solver.step` called
-directly inside the scan: no per-interval `diffeqsolve` overhead) or, with `adaptive=True`, by one
-`diffeqsolve` per sample with a PID step-size controller (for stiff or accuracy-critical runs).
+plant is advanced by `n_sub` fixed steps of the default `solver = "rk4"`, the classic RK4 written
+out in `_advance` (the tableau of `avss_jax.rk4.RK4`, the same arithmetic, without diffrax's
+per-step overhead). The other solvers run through diffrax: `n_sub` fixed steps of
+`solver.step` called directly inside the scan (no per-interval `diffeqsolve` overhead) or, with
+`adaptive=True`, one `diffeqsolve` per sample with a PID step-size controller (for stiff or
+accuracy-critical runs). diffrax is imported only on those paths.
 
 Failures are values, never exceptions, so a batch under `vmap` is never aborted: see `Status`.
 After the first failure the state is frozen at its last finite value and `u = 0`.
@@ -38,7 +42,7 @@ class Status(enum.IntEnum):
 STATUS_NAMES = {s.value: s.name.lower() for s in Status}
 
 
-# Solver name -> its diffrax class, by name: diffrax (~0.3 s to import) is imported on first use,
+# Solver name -> its diffrax class, by name: diffrax (slow to import) is imported on first use,
 # by the adaptive path and the fixed-step solvers other than the inlined default `rk4`.
 SOLVERS = {
     "euler": "Euler",
@@ -55,7 +59,7 @@ SOLVERS = {
 ADAPTIVE_ONLY = ("kvaerno5",)
 
 
-# Bounds on what a run may ask for (issue 14), each stated once. A trajectory holds about
+# Bounds on what a run may ask for, each stated once. A trajectory holds about
 # 11 float64 values per sample (x, y, u, w, y_ref, t): 1e6 samples are ~88 MB per controller.
 MAX_SAMPLES = 1_000_000  # sim.t_final / sim.Ts (and identify.n_samples x identify.hold)
 MAX_N_SUB = 1000  # solver steps per sample
@@ -195,7 +199,7 @@ def _advance(sim: Simulator, x, t0, args):
             k4 = dt * vector_field(tb, x + k3, args)
             # Component by component, then one stack (as in `vector_field`): under `vmap` XLA
             # then keeps this combination in the stages' component-major layout, which
-            # vectorises over the batch (measured: +10-16 % trajectories/s at batch 1024).
+            # vectorises over the batch (a whole-array combination does not).
             return jnp.stack(
                 [
                     x[i] + (k1[i] * (1 / 6) + k2[i] * (1 / 3) + k3[i] * (1 / 3) + k4[i] * (1 / 6))
@@ -253,7 +257,7 @@ def simulate(
 
 def loop_body(plant, road, controller, reference, sim):
     """The scan body of one sample `k` (shared with the checkpointed loop of `avss_jax.tune`)."""
-    plant = controller.acting_on(plant)  # the passive baseline's bypass (issue 17)
+    plant = controller.acting_on(plant)  # the passive baseline's bypass
 
     def body(carry, kr):
         k, r = kr

@@ -1,4 +1,4 @@
-"""Gradient-based retuning of the closed-loop poles (issue 6). Core: no file I/O.
+"""Gradient-based retuning of the closed-loop poles. Core: no file I/O.
 
 `objective` differentiates through the whole sampled closed loop (5000 samples for the 5 s
 scenario) and returns one scalar per scenario:
@@ -34,11 +34,12 @@ clip has zero gradient where it acts. The travel limit is lifted to 1 km (a run 
 stopped is penalised by `w_travel` instead of frozen, which would make J discontinuous in the
 poles). Every reported result is re-checked on the exact plant with hard guards (`evaluate_set`).
 
-**Memory.** `simulate` is one `lax.scan`, so reverse mode stores every sample's residuals (Lie
-derivative jvps, RK stages). `rollout` is the same loop as `simulate`, sample for sample, but as a
-scan over segments of a scan over samples with `jax.checkpoint` around each segment: only the
-segment boundaries are stored and each segment is recomputed on the backward pass, so memory is
-O(n / segment + segment) instead of O(n) for about one extra forward pass. (diffrax adjoints do not
+**Memory.** `simulate` is one `lax.scan`, so reverse mode stores every sample's residuals (the
+closed-form Lie derivatives' intermediate terms, RK stages). `rollout` is the same loop as
+`simulate`, sample for sample, but as a scan over segments of a scan over samples with
+`jax.checkpoint` around each segment: only the segment boundaries are stored and each segment is
+recomputed on the backward pass, so memory is O(n / segment + segment) instead of O(n) for about
+one extra forward pass. (diffrax adjoints do not
 apply: the loop is a `lax.scan` over sampled control, not one `diffeqsolve`.)
 """
 
@@ -94,12 +95,12 @@ class TuneSettings(eqx.Module):
       so that the error dynamics of eq (42) are at least as fast as the reference they track).
       It is what lets the tuner leave the paper's poles (39): there the loop hits the travel
       limit at the bump, the smooth loss is flat in the rise penalty (90 % is never reached) and
-      noisy elsewhere, and its local gradient points to *slower* poles (less control effort;
-      measured: 80 Adam steps took -0.7 to -0.01 rad/s without this term). The old default
-      floor, `2.2 / rise_max` = 22 rad/s, started the descent where the post-bump loss is
-      chaotic, and Adam drifted to -2 rad/s (issue 11).
+      noisy elsewhere, and its local gradient points to *slower* poles (less control effort):
+      without this term Adam walks the poles towards 0. The default floor is the prefilter pole,
+      not `2.2 / rise_max` (22 rad/s): a floor that low starts the descent where the post-bump
+      loss is chaotic, and Adam drifts from there to slow poles again.
     - `w_rise`, `w_overshoot`, `w_guard`, `w_saturation`, `w_travel`: penalty weights (J is 1).
-    - `w_comfort`, `w_tyre` (issue 17): weights of ride comfort, the ISO 2631-1 Wk-weighted RMS
+    - `w_comfort`, `w_tyre`: weights of ride comfort, the ISO 2631-1 Wk-weighted RMS
       body acceleration `a_w` in m/s^2 (`avss_jax.comfort.weighted_rms`: a 4-biquad scan, cheap
       next to the closed loop under forward mode), and of road holding, the RMS dynamic tyre load
       over the static load, both on the objective's smoothed plant. With either > 0 the validated
@@ -121,8 +122,8 @@ class TuneSettings(eqx.Module):
       controller's design model inside the objective (at least this). The 4th Lie derivative
       holds the 3rd derivative of the `sqrt|v|` damper term, ~`eps_v^-2.5`, so with
       `plant.smoothed()`'s 1 mm/s the tangents blow up at every zero crossing of the strut
-      velocity: we measured gradients of 1e37 at 1e-3 m/s and of O(10) at 5e-2 m/s (-60 rad/s
-      poles, 2 s horizon). Results are re-checked with the configured model and exact plant.
+      velocity and swamp the gradient; the default of a few cm/s keeps it of moderate size.
+      Results are re-checked with the configured model and exact plant.
     - `gradient`: `"forward"` (forward mode, `jacfwd`: one tangent per parameter, memory
       independent of the horizon; the default, since a pole set has only 4 parameters) or
       `"reverse"` (reverse mode through the segment-checkpointed `rollout`).
@@ -130,7 +131,7 @@ class TuneSettings(eqx.Module):
     - `rise_target`, `overshoot_target`: the requirements the tuner aims at, tighter than
       `metrics.rise_max` / `metrics.overshoot_max` (0: those). They replace the requirements in
       the rise and overshoot penalties and in the validation that selects the result (`tune`), so
-      that the exact plant meets the real requirements with room to spare (issue 11).
+      that the exact plant meets the real requirements with room to spare.
     """
 
     w_model: float = 1.0
@@ -385,7 +386,7 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
         p_settle = jnp.sum(dev2) / jnp.maximum(jnp.sum(win), 1)
         L = L + settings.w_settle * p_settle
         extra["p_settle"] = p_settle
-    if settings.comfort_active:  # issue 17; absent at weight 0, so that program stays the same
+    if settings.comfort_active:  # absent at weight 0, so that program stays the same
         out = outputs(sol.x, sol.w, sp)
         p_comfort = weighted_rms(out["body_acc"], sim.Ts)
         p_tyre = jnp.sqrt(jnp.mean(out["tyre_load_ratio"] ** 2))
@@ -474,7 +475,7 @@ def jitter(plants: PlantParams, roads: Bump, n: int, t_start: float, V: float, s
     """Each scenario repeated `n` times, consecutively: member 0 as given, the others with the
     bump's start moved by `U(-t_start, t_start)` s and its speed scaled by `1 + U(-V, V)`.
 
-    The objective's ensemble (issue 11): through the bump the saturated loop is chaotic, so the
+    The objective's ensemble: through the bump the saturated loop is chaotic, so the
     loss of one scenario is a noisy function of the poles whose local gradient can point anywhere;
     the mean over nearby bumps is smoother, and its minimiser does not hang on the last bit."""
     rep = lambda a: jnp.repeat(a, n, axis=0)  # noqa: E731
@@ -498,8 +499,8 @@ class Validation(eqx.Module):
     `n + 1` runs per scenario in a second batch.
 
     Both batches count: in these chaotic loops the "same" nominal run compiled for another batch
-    size is another draw (measured: overshoot 7.4 % in a batch of one where the nominal member of
-    the 33-member batch had 2.5 %).
+    size is another draw (the overshoot of one nominal run can fall on either side of the 5 %
+    requirement, depending on the batch it ran in).
     """
 
     nominal_plants: PlantParams
@@ -578,7 +579,7 @@ def validate(problem: Problem, theta, validation: Validation, settings: TuneSett
         "n": int(J.shape[0]),
         **extra,
     }
-    if settings.comfort_active:  # issue 17: the selection ranks by the weighted sum (`_score`)
+    if settings.comfort_active:  # the selection ranks by the weighted sum (`_score`)
         aw = float(np.mean(np.asarray(m["body_acc_wk_rms"], dtype=float)))
         tyre = float(np.mean(np.asarray(m["tyre_load_rms_ratio"], dtype=float)))
         out.update(
@@ -691,7 +692,7 @@ def tune(
     """Minimise `objective` over `theta` from `theta0` with `optimizer` (Adam, lr 0.05, by
     default), after the bandwidth warm-up `_warmup` when `settings.w_speed > 0`.
 
-    **Selection** (issue 11). The smooth objective on the smoothed plant is a surrogate: its
+    **Selection**. The smooth objective on the smoothed plant is a surrogate: its
     minimum is not where the exact plant meets the requirements best, and through the chaotic
     bump response its value jumps between iterates. With a `validation`, every iterate is
     checked on the exact plant with the hard guards (`validate`) and the result is the first by
