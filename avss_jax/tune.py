@@ -39,8 +39,8 @@ closed-form Lie derivatives' intermediate terms, RK stages). `rollout` is the sa
 `simulate`, sample for sample, but as a scan over segments of a scan over samples with
 `jax.checkpoint` around each segment: only the segment boundaries are stored and each segment is
 recomputed on the backward pass, so memory is O(n / segment + segment) instead of O(n) for about
-one extra forward pass. (diffrax adjoints do not
-apply: the loop is a `lax.scan` over sampled control, not one `diffeqsolve`.)
+one extra forward pass. (diffrax adjoints do not apply: the loop is a `lax.scan` over sampled
+control, not one `diffeqsolve`.)
 """
 
 from __future__ import annotations
