@@ -49,6 +49,8 @@ import sys
 
 import numpy as np
 
+from experiments import published
+
 
 class _Cli:
     """`avss_jax.cli`, imported on first use: the sections rendered from committed files
@@ -85,11 +87,14 @@ SECTIONS = (
 )
 # rendered from committed files only (machine-dependent timings, not re-measured): cheap
 FILE_SECTIONS = ("perf", "sweepbench")
-README = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "README.md")
-ROOT = os.path.dirname(README)
+ROOT = published.ROOT
+README = published.README
 CONFIGS = os.path.join(ROOT, "configs")
 BENCH_RESULTS = os.path.join(ROOT, "benchmarks", "results.json")
 BENCH_SWEEP = os.path.join(ROOT, "benchmarks", "sweep_full.json")
+# How a fresh run is compared with each published block (`experiments/published.py`); a section
+# not named here is exact.
+POLICIES: dict[str, published.Policy] = {}
 
 
 def _g(v, digits: int = 3) -> str:
@@ -1053,34 +1058,20 @@ def run(out: str, only=SECTIONS) -> dict[str, str]:
 
 
 def readme_blocks(text: str) -> dict[str, str]:
-    """The README's generated blocks, `{name: markdown}`."""
-    pat = re.compile(r"<!-- reproduce:(\w+) -->\n(?:(.*?)\n)?<!-- /reproduce:\1 -->", re.S)
-    return {m.group(1): m.group(2) or "" for m in pat.finditer(text)}
-
-
-def update_readme(blocks: dict[str, str], path: str = README) -> None:
-    with open(path) as f:
-        text = f.read()
-    for name, body in blocks.items():
-        start, end = f"<!-- reproduce:{name} -->", f"<!-- /reproduce:{name} -->"
-        pat = re.compile(rf"{start}\n(?:.*?\n)?{end}", re.S)
-        if not pat.search(text):
-            raise SystemExit(f"reproduce: README.md has no block {start}")
-        text = pat.sub(lambda m: f"{start}\n{body}\n{end}", text)
-    with open(path, "w") as f:
-        f.write(text)
+    """The generated blocks of one Markdown text, `{name: markdown}`."""
+    return {m.group(1): m.group(2) or "" for m in published._BLOCK.finditer(text)}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="results/reproduce", help="output folder (default results/reproduce)")
     ap.add_argument("--only", nargs="+", choices=SECTIONS, default=list(SECTIONS))
-    ap.add_argument("--update-readme", action="store_true", help="write the blocks into README.md")
+    ap.add_argument("--update-readme", action="store_true", help="write the blocks into README.md and docs/")
     args = ap.parse_args(argv)
     blocks = run(args.out, args.only)
     if args.update_readme:
-        update_readme(blocks)
-        print(f"[reproduce] updated {', '.join(blocks)} in {README}", file=sys.stderr)
+        files = published.write_blocks(blocks)
+        print(f"[reproduce] updated {', '.join(blocks)} in {', '.join(files)}", file=sys.stderr)
     print(f"[reproduce] wrote {args.out}/ ({', '.join(f'{b}.md' for b in blocks)}, results.json)")
     return 0
 

@@ -6,13 +6,12 @@ without running anything (fast)."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 
 import pytest
 
-from experiments import reproduce
+from experiments import published, reproduce
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +19,7 @@ def reproduced(tmp_path_factory):
     """The reproduce command, run once, in a fresh process (as a user runs it; it compiles some
     hundred large programs, which this test process need not hold)."""
     out = tmp_path_factory.mktemp("reproduce")
-    root = os.path.dirname(reproduce.README)
+    root = published.ROOT
     subprocess.run([sys.executable, "-m", "experiments.reproduce", "--out", str(out)], cwd=root, check=True)
     blocks = {n: (out / f"{n}.md").read_text()[:-1] for n in reproduce.SECTIONS}
     with open(out / "results.json") as f:
@@ -28,31 +27,86 @@ def reproduced(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_readme_blocks_equal_the_reproduce_command(reproduced):
+def test_published_blocks_agree_with_the_reproduce_command(reproduced):
+    """Every block in README.md and docs/ agrees with a fresh run of the reproduce command under
+    its section's policy (`experiments/published.py`): exact to the printed digit for the
+    contracting loops, verdicts and ensemble spreads for the chaotic ones."""
     _, blocks, _ = reproduced
-    with open(reproduce.README) as f:
-        readme = reproduce.readme_blocks(f.read())
-    assert set(readme) == set(reproduce.SECTIONS)
-    for name in reproduce.SECTIONS:
-        assert readme[name] == blocks[name], f"README block {name!r} is stale: run --update-readme"
+    homes = published.find_blocks()
+    assert set(homes) == set(reproduce.SECTIONS)
+    policy = reproduce.POLICIES.get
+    bad = {n: published.disagreements(homes[n][1], blocks[n], policy(n, published.Policy())) for n in homes}
+    bad = {k: v for k, v in bad.items() if v}
+    assert not bad, f"stale blocks (run python -m experiments.reproduce --update-readme): {bad}"
 
 
 @pytest.mark.parametrize("name", reproduce.FILE_SECTIONS)
-def test_readme_benchmark_blocks_equal_the_committed_results(name, tmp_path):
+def test_benchmark_blocks_equal_the_committed_results(name, tmp_path):
     """The Performance block renders `benchmarks/results.json` and the sweep-throughput block
-    `benchmarks/sweep_full.json` (machine-dependent timings, not re-measured): the README shows
-    what the committed files hold."""
-    with open(reproduce.README) as f:
-        readme = reproduce.readme_blocks(f.read())
-    assert name in readme, f"README.md has no block {name!r}"
-    assert readme[name] == reproduce.RUNNERS[name](str(tmp_path), {}), (
-        f"README block {name!r} is stale: run python -m experiments.reproduce --only {name} --update-readme"
+    `benchmarks/sweep_full.json` (machine-dependent timings, not re-measured): the published
+    block shows what the committed files hold, exactly."""
+    homes = published.find_blocks()
+    assert name in homes, f"no README.md or docs/ page has the block {name!r}"
+    assert homes[name][1] == reproduce.RUNNERS[name](str(tmp_path), {}), (
+        f"block {name!r} is stale: run python -m experiments.reproduce --only {name} --update-readme"
     )
 
 
-def test_every_section_has_a_readme_block():
-    with open(reproduce.README) as f:
-        assert set(reproduce.readme_blocks(f.read())) == set(reproduce.SECTIONS)
+def test_every_section_is_published_once():
+    assert set(published.find_blocks()) == set(reproduce.SECTIONS)
+    assert set(reproduce.POLICIES) <= set(reproduce.SECTIONS)
+
+
+def test_a_block_published_twice_is_an_error(tmp_path):
+    (tmp_path / "docs").mkdir()
+    block = "<!-- reproduce:paper -->\nx\n<!-- /reproduce:paper -->\n"
+    (tmp_path / "README.md").write_text(block)
+    (tmp_path / "docs" / "a.md").write_text(block)
+    with pytest.raises(ValueError, match="published twice"):
+        published.find_blocks(str(tmp_path))
+
+
+def test_write_blocks_replaces_each_block_in_its_own_file(tmp_path):
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "README.md").write_text("top\n<!-- reproduce:a -->\nold a\n<!-- /reproduce:a -->\nend\n")
+    (tmp_path / "docs" / "p.md").write_text("<!-- reproduce:b -->\n<!-- /reproduce:b -->\n")
+    published.write_blocks({"a": "new a", "b": "new\nb"}, str(tmp_path))
+    readme = (tmp_path / "README.md").read_text()
+    assert readme == "top\n<!-- reproduce:a -->\nnew a\n<!-- /reproduce:a -->\nend\n"
+    assert published.find_blocks(str(tmp_path))["b"][1] == "new\nb"
+
+
+TABLE = """| Metric | pid | fbl_fast |
+|---|---|---|
+| J | 0.7989 [0.7982, 0.8199] | 0.1735 [0.1627, 0.1896] |
+| Ensemble | 0/8: not met | 8/8: met |
+Poles -62.7 ± 0.67j."""
+POLICY = published.Policy(chaotic=("fbl_fast",), free=("re:^Poles",))
+
+
+def test_exact_parts_pass_a_last_digit_flip_and_fail_a_changed_digit():
+    assert published.disagreements(TABLE, TABLE, POLICY) == []
+    flip = TABLE.replace("0.7989 [", "0.7990 [")  # one unit of the last printed digit
+    assert published.disagreements(TABLE, flip, POLICY) == []
+    changed = TABLE.replace("0.7989 [", "0.7999 [")
+    assert len(published.disagreements(TABLE, changed, POLICY)) == 1
+    assert published.disagreements(TABLE, TABLE.replace("0/8: not met", "1/8: fragile"), POLICY)
+
+
+def test_chaotic_parts_compare_verdicts_and_spreads():
+    inside = TABLE.replace("0.1735 [0.1627, 0.1896]", "0.1801 [0.1655, 0.1912]")
+    assert published.disagreements(TABLE, inside, POLICY) == []
+    outside = TABLE.replace("0.1735 [0.1627, 0.1896]", "0.2601 [0.2500, 0.2700]")
+    assert len(published.disagreements(TABLE, outside, POLICY)) == 1
+    assert len(published.disagreements(TABLE, TABLE.replace("8/8: met", "7/8: fragile"), POLICY)) == 1
+    # a free line is not compared at all; the same line compared exactly fails
+    poles = TABLE.replace("-62.7 ± 0.67j", "-65 (x2)")
+    assert published.disagreements(TABLE, poles, POLICY) == []
+    assert published.disagreements(TABLE, poles, published.Policy(chaotic=("fbl_fast",)))
+
+
+def test_a_changed_line_count_is_a_disagreement():
+    assert published.disagreements(TABLE, TABLE + "\nmore") == ["5 lines published, 6 rendered"]
 
 
 def _meets(m: dict) -> None:
