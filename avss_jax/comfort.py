@@ -1,4 +1,4 @@
-"""Ride comfort: the ISO 2631-1 Wk frequency weighting as a digital filter inside JAX (issue 17).
+"""Ride comfort: the ISO 2631-1 Wk frequency weighting as a digital filter inside JAX.
 
 ISO 2631-1:1997 Annex A defines the weighting `Wk` (vertical whole-body vibration, seated) as the
 product of four analogue factors, with `p = j 2 pi f` and `w_i = 2 pi f_i`:

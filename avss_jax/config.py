@@ -60,10 +60,10 @@ REFERENCES = {"steps": StepSequence}
 ROADS = {"flat": Flat, "bump": Bump, "step": Step, "sine": Sine, "iso8608": ISO8608Road}
 CONTROLLERS = {
     "none": OpenLoop,
-    "passive": Passive,  # issue 17: the actuator bypassed, Table 1 spring and damper only
+    "passive": Passive,  # the actuator bypassed, Table 1 spring and damper only
     "pid": PID,
     "fbl": FBLConfig,
-    "fbl_sky": SkyFBLConfig,  # issue 17: FBL of travel minus `sky` x the centre-of-mass velocity
+    "fbl_sky": SkyFBLConfig,  # FBL of travel minus `sky` x the centre-of-mass velocity
     "fbl_2dof": TwoDOFFBLConfig,  # the same, damping the road's bounce and not the reference's
     "nnfbl": NNFBLConfig,
     "npc": NPCConfig,

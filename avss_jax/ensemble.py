@@ -1,8 +1,8 @@
-"""Perturbation ensembles: how far a result moves under last-bit noise (issue 11). Core: no I/O.
+"""Perturbation ensembles: how far a result moves under last-bit noise. Core: no I/O.
 
 The closed loops through the eq (5) bump saturate the valve and are chaotic (README, "Chaos"): a
-1e-14 relative change of one parameter moves the FBL travel by 0.6 mm. A metric measured once is
-then one draw from a distribution whose width is set by the loop, not by the parameter, and a
+last-bit change of one parameter moves the FBL travel by far more than rounding. The metric of a
+single run is then one draw from a distribution whose width is set by the loop, not by the parameter, and a
 "meets the requirements" decided by a few milliseconds of rise time may flip on another CPU or
 after a harmless change of the compiled code. The ensemble stands in for those machines: `n`
 copies of the plant with every `PlantParams` field scaled by `1 + rel z` and the initial state

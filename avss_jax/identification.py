@@ -1,4 +1,4 @@
-"""NNIOL identification data and validation (Table 3, issue 4). Core code: no I/O, no plotting.
+"""NNIOL identification data and validation (Table 3). Core code: no I/O, no plotting.
 
 **Excitation.** Seeded, piecewise-constant signals inside the valve range `|u| <= u_max`:
 

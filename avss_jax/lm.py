@@ -45,17 +45,12 @@ trust-region style method (damped Newton step solved by QR of the augmented syst
 acceptance and radius rules) which is sound, but (a) Table 3 specifies NNSYSID's algorithm and
 iteration count, and the iteration count of a different damping schedule is not comparable;
 (b) optimistix has no weight-decay term, no per-iteration cost history and no
-restarts; (c) it stops on `rtol/atol` of `y` and `f` only. Measured on a Table 3 sized
-problem (synthetic input-affine ARX data, N = 4998 regressors, P = 36 weights, float64, a shared
-and loaded 2-core CPU, same initialisation, seed 0, times after compilation):
-
-    marq rule (this module), 500 passes:            cost 2.0637e-07   2.0 s
-    scipy least_squares(method="lm"), 3600 nfev:    cost 2.0638e-07   39 s (host callbacks)
-    optimistix.LevenbergMarquardt(1e-8, 1e-8):      cost 2.0648e-07   5.1 s, hit max_steps=500
-
-so optimistix reaches nearly the same cost but is slower and does not terminate within 500
-steps, and it cannot express the reference algorithm; we therefore keep marq's rule, in
-optimistix's solver shape.
+restarts; (c) it stops on `rtol/atol` of `y` and `f` only. On a Table 3 sized problem
+(synthetic input-affine ARX data, 4998 regressors, 36 weights, float64, the same initialisation)
+optimistix reaches nearly the same cost as marq's rule but takes longer and does not terminate
+within 500 steps, and `scipy.optimize.least_squares(method="lm")`, through host callbacks, takes
+far longer (`benchmarks/bench_lm.py` times marq against SciPy). Since optimistix also cannot
+express the reference algorithm, we keep marq's rule, in optimistix's solver shape.
 """
 
 from __future__ import annotations
@@ -165,7 +160,8 @@ class Marq(eqx.Module):
     - `jacobian`: `"fwd"` (default, any `fn`): `jax.jacfwd`, P forward-mode passes. `"rows"`:
       for residuals whose row `i` depends only on row `i` of every `args` leaf (a one-step-ahead
       prediction error, as NNIOL's): one `value_and_grad` per row, vmapped. Same Jacobian (to
-      rounding); 13x faster on the Table 3 networks (36 weights, 5000 rows).
+      rounding); far faster where rows outnumber weights, as for the Table 3 networks
+      (36 weights, 5000 rows; `benchmarks/bench_lm.py` times both).
     - `callback`: optional host function `callback(n_iter, cost, lam)`, called through
       `jax.debug.callback` every `callback_every` passes and at the end. Off by default.
     - `callback_every`: callback period in passes.

@@ -29,7 +29,7 @@ Conventions (stated once, used everywhere):
   the first sample at which one of their running sums stops being finite (`nonfinite_from`).
   Metrics that are NaN by definition (a step after the failure or never reached, `settle_dev`
   without a window) do not count.
-- **Comfort and road holding** (issue 17), over the same valid samples: `body_acc_wk_rms`, the
+- **Comfort and road holding**, over the same valid samples: `body_acc_wk_rms`, the
   ISO 2631-1 weighted RMS body acceleration `a_w` (Wk, `avss_jax.comfort`; m/s^2);
   `tyre_load_rms_ratio` and `tyre_load_ratio_peak`, the RMS and peak dynamic tyre load
   `|kt (x2 - w)|` over the static load `(ms + mu) g`; `time_off_ground_s`, the time with the tyre
@@ -226,7 +226,7 @@ def compute_metrics(
     return m
 
 
-# The comfort and road-holding metrics that `ratios_to_passive` reports (issue 17).
+# The comfort and road-holding metrics that `ratios_to_passive` reports.
 RATIO_KEYS = (
     "body_acc_wk_rms",
     "body_acc_rms",

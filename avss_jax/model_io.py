@@ -358,8 +358,8 @@ def read_model(
         )
 
     # The skeleton's shapes and dtypes only (`eqx.filter_eval_shape`): every leaf is read from
-    # the file, so initialising it (random weights, one small compilation per layer shape) was
-    # ~1 s of `avss run configs/paper.toml` per NN controller, for nothing (issue 15).
+    # the file, so initialising it (random weights, one small compilation per layer shape) would
+    # add compilations to every `avss run` with an NN controller, for nothing.
     def init():
         scaling_like = Scaling(*(jnp.zeros((), np_dtype) for _ in _SCALING_FIELDS))
         return NNIOLModel.init(file_structure, scaling_like, key=jr.PRNGKey(0), dtype=np_dtype)

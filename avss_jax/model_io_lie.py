@@ -1,4 +1,4 @@
-"""Saving and loading the Lie-derivative networks of `avss_jax.nn_lie` (issue 12).
+"""Saving and loading the Lie-derivative networks of `avss_jax.nn_lie`.
 
 The same format, checks and refusals as the NNIOL model files (`avss_jax.model_io`): `model.eqx`
 (`eqx.tree_serialise_leaves` of the `LieNetworks`) beside a `model.json` sidecar holding the

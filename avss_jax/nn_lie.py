@@ -1,4 +1,4 @@
-"""Neural-network approximations of the Lie derivatives `Lf^4 h(x)` and `Lg Lf^3 h(x)` (issue 12).
+"""Neural-network approximations of the Lie derivatives `Lf^4 h(x)` and `Lg Lf^3 h(x)`.
 
 NN feedback linearisation of the continuous plant in the manner of Yesildirek & Lewis (1995,
 "Feedback linearization using neural networks", Automatica 31(11)), which the paper cites: for the
@@ -45,7 +45,7 @@ MAX_ROWS = 200_000  # identify.n_train / n_test
 
 
 class LieIdentifySettings(eqx.Module):
-    """The `[identify]` section with `kind = "lie"` (`avss identify`, issue 12): closed-loop data
+    """The `[identify]` section with `kind = "lie"` (`avss identify`): closed-loop data
     from the exact FBL with `data_poles` and `data_prefilter` on the bumps `data_V x data_a`
     (every second one held out), `n_train` / `n_test` states drawn, networks of `LieStructure`
     (`hidden_f`, `hidden_g`, `depth_f`, `depth_g`) trained by `max_iter` LM passes, `n_restarts`."""

@@ -1,4 +1,4 @@
-"""Pole parameterisations for gradient-based tuning of pole-placement controllers (issue 6).
+"""Pole parameterisations for gradient-based tuning of pole-placement controllers.
 
 An unconstrained vector `theta` maps to a set of closed-loop poles that is stable for *every*
 finite `theta`, so an optimiser can take any step. The set is built from *factors*:
@@ -13,8 +13,8 @@ finite `theta`, so an optimiser can take any step. The set is built from *factor
 Log-speeds make the optimiser scale-free (a step of 0.1 in `a` is a 10 % change of speed
 whether the pole is at -0.7 or -70 rad/s), which is what lets one learning rate take the paper's
 poles (39) at -0.7 rad/s to poles near -60 rad/s in tens of iterations. The optional speed bound
-`s_max` (`|p| < s_max`) keeps the optimiser away from poles so fast that the guards of MODEL-NOTES 5
-do all the work.
+`s_max` (`|p| < s_max`) keeps the optimiser away from poles so fast that the FBL's guards
+(`docs/model.md#fbl-guards`) do all the work.
 
 `domain = "discrete"` (for NNFBL, whose error dynamics are in `z`): each continuous pole `p` maps
 to `z = exp(p Ts)`, so `|z| = exp(Re(p) Ts) < 1`: strictly inside the unit circle for every
@@ -22,7 +22,7 @@ to `z = exp(p Ts)`, so `|z| = exp(Re(p) Ts) < 1`: strictly inside the unit circl
 same speed bound (`|z| > exp(-s_max Ts)`) and the same log-speed scaling. It covers the open unit
 disc off the negative real axis, which is every pole a sampled continuous design can have.
 
-## Poles from a config, in one place (issue 13)
+## Poles from a config, in one place
 
 - `to_arrays`: config poles (numbers, or `[re, im]` pairs) to `(re, im)` arrays;
 - `check`: how many, which half plane or disc, conjugate pairs (raises `ParameterError` on the

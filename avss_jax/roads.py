@@ -119,7 +119,7 @@ class ISO8608Road(eqx.Module):
     phases come from `seed`. `build()` makes the road."""
 
     road_class: str = "C"
-    # issue 17: the roughness Gd(n0) in m^3, traced (a sweep axis); given, it replaces the
+    # the roughness Gd(n0) in m^3, traced (a sweep axis); given, it replaces the
     # class's geometric mean (the class then names only the default)
     Gd0: float | None = None
     V: float = 30.0
@@ -164,10 +164,11 @@ class ISO8608(AbstractRoad):
     `n_i` and carries exactly the standard's power in its band, `Gd0 b_i` with
     `b_i = int (n/n0)^-2 dn = n0^2 (1/n_lo - 1/n_hi)`. So every octave gets its standard power
     and the variance is the standard's integral over `[n_min, n_max]` (class C, 0.011-2.83
-    cycle/m: RMS 15.2 mm). (Evenly spaced lines with `Gd(n_i) dn` gave the lowest line 2.6x its
-    octave's power and the road 1.87x the variance, issue 14.) Phases `phi_i` are uniform from
-    the seed. Use `ISO8608.make`. The profile is faded in linearly over `t_fade` seconds so that
-    the car, which starts at rest at w = 0, does not see a step at t = 0.
+    cycle/m: RMS 15.2 mm). (Evenly spaced lines weighted by `Gd(n_i) dn` would give the lowest
+    line, where the PSD is steepest, far more than its octave's power, and the road too much
+    variance.) Phases `phi_i` are uniform from the seed. Use `ISO8608.make`. The profile is faded
+    in linearly over `t_fade` seconds so that the car, which starts at rest at w = 0, does not see
+    a step at t = 0.
 
     `Gd0` is a traced leaf, so a sweep over roughness (`road.Gd0`, e.g. the class means
     16e-6, 64e-6, 256e-6, 1024e-6 m^3 for A-D) does not recompile; `make(Gd0=...)` sets it

@@ -1,4 +1,4 @@
-"""The config schema, derived from the Modules it builds (issue 13). No file I/O here.
+"""The config schema, derived from the Modules it builds. No file I/O here.
 
 A config table (`[sim]`, `[road]`, one `[[controllers]]` entry, ...) is read into a *config
 class*: an `eqx.Module` (or dataclass) whose init fields are the table's keys. Each key's type

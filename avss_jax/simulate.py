@@ -63,7 +63,7 @@ ADAPTIVE_ONLY = ("kvaerno5",)
 # 11 float64 values per sample (x, y, u, w, y_ref, t): 1e6 samples are ~88 MB per controller.
 MAX_SAMPLES = 1_000_000  # sim.t_final / sim.Ts (and identify.n_samples x identify.hold)
 MAX_N_SUB = 1000  # solver steps per sample
-MAX_SOLVER_STEPS = 100_000_000  # samples x n_sub, ~100 s of RK4 for one trajectory
+MAX_SOLVER_STEPS = 100_000_000  # samples x n_sub, minutes of RK4 for one trajectory
 
 
 class Simulator(eqx.Module):

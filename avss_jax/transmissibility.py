@@ -1,5 +1,5 @@
 """Transmissibility of the sampled closed loop from road to body acceleration, travel and tyre
-load, by autodiff linearisation, and the small-amplitude sine runs that check it (issue 17).
+load, by autodiff linearisation, and the small-amplitude sine runs that check it.
 
 **Linearisation.** At the operating point (the origin at rest, `u = 0`, `w = 0`, reference 0)
 `jax.jacfwd` gives the plant's `dx/dt = A x + B u + E w` (eqs (6)-(16)) and the controller's
@@ -15,10 +15,10 @@ approximation of the controller.
 
 **Which plant.** The exact damper `bs_nl sgn(v) sqrt|v|` has an infinite slope at `v = 0`, so the
 exact plant has no small-signal linearisation: its small-amplitude response depends on the
-amplitude at every amplitude. The transmissibility is that of the smooth plant of MODEL-NOTES 4
-(`PlantParams.smoothed()`, `eps_v` = 1 mm/s: a damper slope of `bs_lin + bs_nl / sqrt(eps_v)`
-= 13.3 kN s/m at rest), and the check runs the same smooth nonlinear plant at road amplitudes
-whose strut velocities stay well below `eps_v`.
+amplitude at every amplitude. The transmissibility is that of the smooth plant
+(`docs/model.md#smoothing`, `PlantParams.smoothed()`, `eps_v` = 1 mm/s: a damper slope of
+`bs_lin + bs_nl / sqrt(eps_v)` = 13.3 kN s/m at rest), and the check runs the same smooth
+nonlinear plant at road amplitudes whose strut velocities stay well below `eps_v`.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`avss identify CONFIG --out DIR`: NNIOL identification (eq (43), Table 3, issue 4).
+"""`avss identify CONFIG --out DIR`: NNIOL identification (eq (43), Table 3).
 
 Edge code: validates the `[identify]` section, generates data on the simulated `[plant]`,
 trains by Levenberg-Marquardt with progress on stdout, validates, and writes atomically
@@ -74,7 +74,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     cfg = read_config(args.config, args.set)
     if isinstance(cfg.get("identify"), dict) and cfg["identify"].get("kind", "nniol") == "lie":
-        from .identify_lie import run_lie  # issue 12: the Lie-derivative networks
+        from .identify_lie import run_lie  # the Lie-derivative networks
 
         return run_lie(args, cfg)
     u_max = cfg["plant"]["u_max"]

@@ -1,5 +1,5 @@
 """`avss identify CONFIG --out DIR` with `identify.kind = "lie"`: train the Lie-derivative networks
-of `avss_jax.nn_lie` (issue 12) and write them as `model.eqx` + `model.json` (the NNIOL format,
+of `avss_jax.nn_lie` and write them as `model.eqx` + `model.json` (the NNIOL format,
 `avss_jax.model_io_lie`) plus `identification.json` (the fits on held-out states).
 
 Data: the states of simulated closed loops (exact FBL with `data_poles` / `data_prefilter`, and

@@ -1,11 +1,10 @@
-"""Compiled programs kept on disk between `avss` commands (issue 15, "commands that answer in
-seconds"). Edge code: the core stays pure; `avss run` calls its programs through `Programs`.
+"""Compiled programs kept on disk between `avss` commands, so that a warm command answers in
+seconds. Edge code: the core stays pure; `avss run` calls its programs through `Programs`.
 
 JAX's persistent compilation cache (`avss_jax._runtime.configure_cache`) saves the XLA compile of
-a warm run, but each run still traces its Python and lowers it to find the cache entry: ~0.25 s
-per program for a PID or FBL scenario, ~0.85 s for the NPC's, 2.5 s of the 6.9 s of a warm
-`avss run configs/paper.toml --ensemble 0` (measured on the 2-core machine of
-`benchmarks/results.json`). `Programs.call(fn, *args)` computes what `eqx.filter_jit(fn)(*args)`
+a warm run, but each run still traces its Python and lowers it to find the cache entry, once per
+program (the NPC's most of all): a large share of a warm `avss run configs/paper.toml`
+(`benchmarks/bench_startup.py`). `Programs.call(fn, *args)` computes what `eqx.filter_jit(fn)(*args)`
 computes (same jaxpr, same compiled code: the results are bit-identical, tested), and keeps the
 compiled executable (`jax.experimental.serialize_executable`) in `FOLDER/KEY.pkl`, so that the
 next process with the same program loads it instead of tracing, lowering and compiling.
@@ -155,8 +154,8 @@ class Programs:
 
     def prefetch(self, fn, *args, **kwargs) -> None:
         """Start reading the entry of `call(fn, *args, **kwargs)` in a background thread
-        (loading an executable links its machine code, ~0.1 s, mostly outside the GIL: the
-        eight of the paper config loaded in 0.45 s on two threads, 0.65 s on one)."""
+        (loading an executable links its machine code, mostly outside the GIL, so the loads
+        overlap the main thread's work)."""
         key = self._key(fn, (args, kwargs))
         path = self._path(key)
         if path is None or key in self._mem or key in self._pending or not os.path.exists(path):

@@ -36,7 +36,7 @@ def run(args) -> int:
     members = perturb(scen.plant, ens["n"], ens["rel"], ens["seed"]) if ens["n"] > 0 else None
     programs, calls = _programs(scen, members)
     workers = None
-    if _runtime.is_cli():  # the figures' matplotlib loads beside the JAX work (issue 15)
+    if _runtime.is_cli():  # the figures' matplotlib loads beside the JAX work
         from .figure_workers import MIN_AXES, FigureWorkers
 
         if 3 + 2 * len(scen.controllers) >= MIN_AXES:
@@ -151,7 +151,7 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
                     flush=True,
                 )
         passive = [c["name"] for c in cfg["controllers"] if c["kind"] == "passive"]
-        if passive:  # issue 17: comfort and road holding relative to the passive baseline
+        if passive:  # comfort and road holding relative to the passive baseline
             from ..metrics import ratios_to_passive
 
             base = results[passive[0]]
@@ -181,7 +181,7 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
                 workers.submit(job)
             workers.finish()
         else:
-            from .plotting import write_run_figures  # matplotlib loads only to draw (issue 15)
+            from .plotting import write_run_figures  # matplotlib loads only to draw
 
             write_run_figures(*figures)
     if programs is not None:

@@ -1,4 +1,4 @@
-"""`avss tune CONFIG --out DIR`: gradient-based retuning of an FBL controller's poles (issue 6).
+"""`avss tune CONFIG --out DIR`: gradient-based retuning of an FBL controller's poles.
 
 Edge code: validates the `[tune]` section, runs `avss_jax.tune.tune`, re-checks before and after
 on the exact plant with hard guards, and writes `tuned.toml`, `history.csv`, `metrics.json` and

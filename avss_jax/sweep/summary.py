@@ -1,6 +1,6 @@
 """The summary of a sweep table (`run.assemble`): per controller, failure and requirement
 counts, the worst case, mean and percentiles of each metric, and with a passive controller in
-the sweep, every controller's ratios to it scenario by scenario (issue 17). Written to
+the sweep, every controller's ratios to it scenario by scenario. Written to
 `summary.json` by `avss_jax.cli.sweep`.
 """
 
@@ -32,7 +32,7 @@ SUMMARY_METRICS = (
     "travel_rms",
     "settle_dev",
 )
-# issue 17: with a passive controller in the sweep, each controller's ratio to it, per scenario.
+# With a passive controller in the sweep, each controller's ratio to it, per scenario.
 RATIO_METRICS = (
     "body_acc_wk_rms",
     "body_acc_rms",
