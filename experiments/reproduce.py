@@ -1,13 +1,16 @@
-"""One command behind the README's result tables (issue 11).
+"""One command behind the published result tables of the README and the docs.
 
     python -m experiments.reproduce --out results/reproduce [--only paper tune accuracy] [--update-readme]
 
 Each section runs the project's own commands on the current code and renders a Markdown block;
-`--update-readme` writes every block into README.md between its markers
-`<!-- reproduce:NAME -->` and `<!-- /reproduce:NAME -->`, and `tests/test_reproduce.py` re-runs
-the sections and checks that the README's blocks equal what they render. Sections:
+`--update-readme` writes every block between its markers `<!-- reproduce:NAME -->` and
+`<!-- /reproduce:NAME -->`, in README.md or the docs page that holds it
+(`experiments/published.py`), and `tests/test_reproduce.py` re-runs the sections and checks that
+each published block agrees with what they render, under the section's entry in `POLICIES`:
+exact to the printed digit for contracting loops, verdicts and spreads for chaotic ones.
+Sections:
 
-- `model`: MODEL-NOTES 1: the eigenvalues of the linearised plant with the actuator sign as
+- `model`: the eigenvalues of the linearised plant with the actuator sign as
   printed and as used, and the open-loop (u = 0, valve closed) response to the eq (5) bump
   (`avss run configs/open_loop.toml`).
 - `zn`: the Ziegler-Nichols relay experiment (`python -m experiments.zn_tune configs/paper.toml`).
@@ -88,7 +91,6 @@ SECTIONS = (
 # rendered from committed files only (machine-dependent timings, not re-measured): cheap
 FILE_SECTIONS = ("perf", "sweepbench")
 ROOT = published.ROOT
-README = published.README
 CONFIGS = os.path.join(ROOT, "configs")
 BENCH_RESULTS = os.path.join(ROOT, "benchmarks", "results.json")
 BENCH_SWEEP = os.path.join(ROOT, "benchmarks", "sweep_full.json")
@@ -249,7 +251,7 @@ def _valve_open_rows(results: dict) -> list[str]:
     rows, res = [], {}
     for d in (0.02, 0.04):
         cells = []
-        for sign in (1, -1):  # y up: u = -u_max (a positive u extends the strut, MODEL-NOTES 3)
+        for sign in (1, -1):  # y up: u = -u_max (a positive u extends the strut)
             f = _rhs(p, road, -sign * p["u_max"])
             sol = solve_ivp(
                 f, (0.0, 1.0), np.zeros(6), method="DOP853", rtol=1e-10, atol=1e-14, dense_output=True
@@ -463,8 +465,9 @@ def section_paper(out: str, results: dict) -> str:
 
 
 def _rhs(p: dict, road: dict, u: float):
-    """The exact plant of eqs (6)-(16) in NumPy (consistent sign, MODEL-NOTES 1), independent of
-    the JAX code: spool command clipped at `x6_max`, the `sqrt|v|` damper, the orifice law."""
+    """The exact plant of eqs (6)-(16) in NumPy (the consistent actuator sign of docs/model.md),
+    independent of the JAX code: spool command clipped at `x6_max`, the `sqrt|v|` damper, the
+    orifice law."""
     ms, mu, A, Ps = p["ms"], p["mu"], p["A"], p["Ps"]
     cmd = min(max(p["Kv"] * u, -p["x6_max"]), p["x6_max"])
 
@@ -646,7 +649,7 @@ def section_nnfbl(out: str, results: dict) -> str:
 
 
 def section_nncontrol(out: str, results: dict) -> str:
-    """Issue 12: the NN controllers of the paper run (its 8-member ensemble), a 32-member
+    """The NN controllers of the paper run (its 8-member ensemble), a 32-member
     ensemble of `npc` (seed 0), the Lie networks' held-out fit (`models/lie/model.json`) and where
     `nnfbl_lie` fails."""
     import jax.numpy as jnp
@@ -769,7 +772,7 @@ def section_tunerandom(out: str, results: dict) -> str:
 
 
 def section_skytune(out: str, results: dict) -> str:
-    """`avss tune configs/tune_fbl_sky.toml` (issue 17): the skyhook FBL tuned with comfort and
+    """`avss tune configs/tune_fbl_sky.toml`: the skyhook FBL tuned with comfort and
     tyre-load terms on the eq (5) bump; before/after on the exact plant against passive (`avss run`
     of its `tuned.toml`), the first iterate's loss terms, and both controllers on ISO 8608 C at
     20 m/s (`avss run configs/sweep_road_class.toml` with the start's and the tuned settings)."""

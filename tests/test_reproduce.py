@@ -1,4 +1,4 @@
-"""Issue 11: the README's result blocks come from `python -m experiments.reproduce`, and the
+"""The published result blocks come from `python -m experiments.reproduce`, and the
 headline claims hold from perturbed starts (slow: the full 5 s runs, some minutes here). The
 blocks rendered from committed benchmark files (`reproduce.FILE_SECTIONS`) are also checked
 without running anything (fast)."""
@@ -194,7 +194,7 @@ def test_accuracy_block_bounds_the_documented_error(reproduced):
 
 @pytest.mark.slow
 def test_npc_meets_in_every_member(reproduced):
-    """Issue 12: NN predictive control meets the requirements in the paper run's 8 members and in
+    """NN predictive control meets the requirements in the paper run's 8 members and in
     32 more (seed 0), with J below the Table 2 PID's."""
     _, _, results = reproduced
     npc, pid = results["paper"]["npc"], results["paper"]["pid"]
