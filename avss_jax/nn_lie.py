@@ -9,8 +9,8 @@ relative-degree-4 output `y = h(x)` of eqs (6)-(16),
 and two one-hidden-layer tanh MLPs `F~(x) ~ Lf^4 h(x)`, `G~(x) ~ Lg Lf^3 h(x)` replace the two
 model terms in the exact law `u = (nu - Lf^4 h) / Lg Lf^3 h` (eq (38), `avss_jax.controllers.fbl`).
 They are trained offline by the project's `marq` Levenberg-Marquardt (`avss_jax.lm`, as the NNIOL
-networks of eq (43)) on states visited by simulated closed loops, against the autodiff Lie
-derivatives of the (smoothed) design model (`avss_jax.controllers.fbl.lie_derivatives`).
+networks of eq (43)) on states visited by simulated closed loops, against the exact (closed-form)
+Lie derivatives of the (smoothed) design model (`avss_jax.controllers.fbl.lie_derivatives`).
 
 **Scaling.** Each state component is standardised by the training states' mean and std; each
 target by its mean and std. `LieNetworks.lf4h` and `LieNetworks.lglf3h` take and return physical
@@ -201,7 +201,8 @@ class LieNetworks(eqx.Module):
 def lie_targets(
     X: Float[ArrayLike, "M 6"], model: PlantParams
 ) -> tuple[Float[Array, "M 5"], Float[Array, " M"]]:
-    """The autodiff Lie derivatives `[h .. Lf^4 h]` and `Lg Lf^3 h` of `model` at the states `X`."""
+    """The closed-form Lie derivatives `[h .. Lf^4 h]` and `Lg Lf^3 h` of `model` at the states
+    `X` (`avss_jax.controllers.fbl.lie_derivatives`)."""
     return jax.jit(jax.vmap(lambda x: lie_derivatives(x, model)))(jnp.asarray(X, dtype=float))
 
 

@@ -4,7 +4,7 @@ of `avss_jax.nn_lie` and write them as `model.eqx` + `model.json` (the NNIOL for
 
 Data: the states of simulated closed loops (exact FBL with `data_poles` / `data_prefilter`, and
 the Table 2 PID) under eq (5) bumps over the grid `data_V` x `data_a`, tracking the config's
-reference; the targets are the autodiff Lie derivatives of the config's smoothed design model
+reference; the targets are the closed-form Lie derivatives of the config's smoothed design model
 (`[plant]` + `[model]`, as `avss run` builds it). The scenarios alternate between training and
 held-out, so the held-out states come from bumps the networks never saw. The `[identify]` keys
 (all optional but `kind`):
