@@ -9,10 +9,10 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 # Tolerances, recorded in one place.
-ORACLE_TRAVEL_ATOL = 1e-6  # m, max travel error against SciPy (issue 2)
+ORACLE_TRAVEL_ATOL = 1e-6  # m, max travel error against SciPy
 FD_RTOL = 1e-4  # gradients vs central finite differences
 VMAP_RTOL = 1e-12  # vmap vs loop, jit vs eager (same float64 arithmetic)
-FD_GRAD_RTOL = 1e-3  # the tuning objective's gradients vs central differences (issue 6)
+FD_GRAD_RTOL = 1e-3  # the tuning objective's gradients vs central differences
 
 # A short bump scenario for the tuner's tests (0.6 s, one 2 cm step at 0.1 s, the bump at 0.3 s):
 # append [[controllers]] tables.

@@ -1,4 +1,4 @@
-"""`avss_jax.batch_loop` (issue 15): the online-metrics loop equals simulate + compute_metrics."""
+"""`avss_jax.batch_loop`: the online-metrics loop equals simulate + compute_metrics."""
 
 import dataclasses
 

@@ -1,4 +1,4 @@
-"""Issue 17: the ISO 2631-1 Wk weighting against the standard's table, the passive baseline
+"""The ISO 2631-1 Wk weighting against the standard's table, the passive baseline
 against an independent SciPy oracle, and the comfort / road-holding metrics recomputed by hand."""
 
 import numpy as np

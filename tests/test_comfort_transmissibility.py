@@ -1,4 +1,4 @@
-"""Issue 17: the autodiff transmissibility of the sampled loop against small-amplitude sine runs
+"""The autodiff transmissibility of the sampled loop against small-amplitude sine runs
 of the nonlinear (smooth) plant, within 5 %; and the skyhook FBL damps the bounce."""
 
 import numpy as np

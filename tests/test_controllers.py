@@ -131,7 +131,7 @@ def test_closed_form_lie_derivatives_equal_nested_jvp(kind):
     """Random states (some at the damper's kink v = 0 and the valve's x6 = 0), with and without
     the road fed forward: the closed forms agree with nested autodiff to rounding, relative to
     each derivative's size over the sample; for the travel, `h`, `Lf h`, `Lf^2 h` bit for bit
-    (issue 15: the closed form replaced the nested jvps in the controllers)."""
+    (the controllers use the closed forms; nested `jax.jvp` of the drift is the reference here)."""
     from avss_jax.controllers.fbl_sky import sky_lie_derivatives, sky_output
 
     model = {

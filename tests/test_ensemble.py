@@ -1,4 +1,4 @@
-"""Issue 11: perturbation ensembles (`avss run --ensemble N`) and the tuner's selection pieces."""
+"""Perturbation ensembles (`avss run --ensemble N`) and the tuner's selection pieces."""
 
 from __future__ import annotations
 

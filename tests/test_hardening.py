@@ -1,4 +1,4 @@
-"""Issue 14: `--out` checked before any work, signals, bounds, sidecars, failed-run metrics,
+"""`--out` checked before any work, signals, bounds, sidecars, failed-run metrics,
 config-relative paths, one-line argument errors. Every refusal is exit 2 and one line on stderr,
 with no traceback and no temporary or output folder left behind."""
 

@@ -1,4 +1,4 @@
-"""Identification data, validation metrics and the `avss identify` CLI (issue 4). Tiny sizes."""
+"""Identification data, validation metrics and the `avss identify` CLI. Tiny sizes."""
 
 import json
 

@@ -146,7 +146,7 @@ def test_scaling_disagreement(saved):
     ],
 )
 def test_sidecar_fields_are_validated_like_config_keys(saved, field, value, needle):
-    """Issue 14: each sidecar field is checked for type and range, one line naming it."""
+    """Each sidecar field is checked for type and range, one line naming it."""
     eqx_path, json_path = saved
     sidecar = json.loads(json_path.read_text())
     *head, last = field.split(".")

@@ -1,5 +1,5 @@
-"""NN feedback linearisation of the continuous plant (issue 12): the committed networks against
-the autodiff Lie derivatives on held-out states, vmap against a loop, model-file refusals."""
+"""NN feedback linearisation of the continuous plant: the committed networks against the exact
+(closed-form) Lie derivatives on held-out states, vmap against a loop, model-file refusals."""
 
 import json
 import os

@@ -1,4 +1,4 @@
-"""NN predictive control on the NNIOL model (issue 12): the per-sample optimisation against
+"""NN predictive control on the NNIOL model: the per-sample optimisation against
 scipy.optimize, vmap against a loop, config and model-file refusals, the paper-config claim."""
 
 import os

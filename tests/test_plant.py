@@ -47,8 +47,9 @@ def test_open_loop_cli_matches_scipy(tmp_path, sets, oracle):
     assert json.loads((out / "metrics.json").read_text())["passive"]["status"] == "ok"
 
 
-def test_open_loop_peak_matches_model_notes():
-    """MODEL-NOTES 1: the passive bump response peaks at about 5.6 mm near t = 1.58 s."""
+def test_open_loop_bump_peak():
+    """Consistent sign (`docs/model.md#actuator-sign`): the open-loop bump response peaks at about
+    5.6 mm near t = 1.58 s."""
     s = av.simulate_jit(av.PlantParams(), av.Bump(), av.OpenLoop(), av.StepSequence())
     k = int(np.argmax(np.abs(s.y)))
     assert abs(float(s.y[k]) - 5.6e-3) < 0.1e-3
@@ -56,7 +57,7 @@ def test_open_loop_peak_matches_model_notes():
 
 
 def test_linearisation_eigenvalues():
-    """Consistent sign, linear spring/damper: the MODEL-NOTES 1 eigenvalues within 1 %."""
+    """Consistent sign, linear spring/damper: the eigenvalues of `docs/model.md#actuator-sign` within 1 %."""
     ev = np.linalg.eigvals(np.asarray(linearise(av.PlantParams(bs_nl=0.0, bs_sym=0.0))))
     expected = [-10.4 + 385.9j, -10.4 - 385.9j, -0.02 + 23.7j, -0.02 - 23.7j, -30.0]
     for e in expected:
@@ -139,7 +140,7 @@ def test_roads():
 
 def test_vectorisable_roots_keep_the_bits_of_the_plain_form(monkeypatch):
     """`signed_sqrt` and `smooth_terms_derivatives` are written so that XLA leaves no scalar
-    `rsqrt` call in their loops (issue 15); evaluated and differentiated (forward, reverse, second
+    `rsqrt` call in their loops; evaluated and differentiated (forward, reverse, second
     order, inside the plant's vector field) they give the bits of the plain `v / sqrt(sqrt(.))`
     and `1 / sqrt(.)` they replace (each helper's `.plain`, which the monkeypatch swaps back in)."""
     import avss_jax.plant as P

@@ -1,4 +1,4 @@
-"""`avss run`'s compiled programs on disk and its figure workers (issue 15, commands that answer in
+"""`avss run`'s compiled programs on disk and its figure workers (commands that answer in
 seconds): a program loaded by another process computes the same bits as `eqx.filter_jit`, a
 changed static value is another program, an unreadable entry is compiled again, figures drawn by
 the workers are the pixels drawn in-process."""

@@ -1,4 +1,4 @@
-"""Issue 17: the ISO 8608 roughness `road.Gd0` as a traced sweep axis, the road-class sweep config,
+"""The ISO 8608 roughness `road.Gd0` as a traced sweep axis, the road-class sweep config,
 its ratio-to-passive summary and the comfort-against-road-holding scatter.
 
 One sweep of the shipped config on a 50 ms horizon (one chunk) keeps this file quick.

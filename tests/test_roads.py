@@ -1,4 +1,4 @@
-"""ISO 8608 road power (issue 14): every octave gets the standard's power, the variance is the
+"""ISO 8608 road power: every octave gets the standard's power, the variance is the
 standard's integral over the band, for every class; `road.t_fade` takes effect."""
 
 import jax

@@ -1,4 +1,4 @@
-"""The config schema is the Modules' own (issue 13): a new field on a Module is, with no other
+"""The config schema is the Modules' own: a new field on a Module is, with no other
 change, a key that TOML reads, `--set` overrides, a sweep varies and `__check_init__` validates.
 
 The test adds a field to a subclass of `PlantParams` and puts the subclass where `PlantParams`

@@ -1,4 +1,4 @@
-"""Batched robustness sweeps (issue 5): spec parsing, exactness against single runs and
+"""Batched robustness sweeps: spec parsing, exactness against single runs and
 `avss run --set`, 2-device sharding, resumability, divergence flags, user errors, shipped configs.
 
 Short horizons (0.3 s) keep this file quick; every test shares the compiled chunk programs
@@ -404,7 +404,7 @@ def test_shipped_configs_smoke(name, n, sets, tmp_path):
 
 
 # --------------------------------------------------------------------------------------------
-# --out checks, the folder lock and the multi-process flags (issues 14 and 16)
+# --out checks, the folder lock and the multi-process flags
 
 
 def _error_line(capsys) -> str:

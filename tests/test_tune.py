@@ -1,4 +1,4 @@
-"""Issue 6: pole parameterisation, the differentiable tuning objective and `avss tune`.
+"""Pole parameterisation, the differentiable tuning objective and `avss tune`.
 
 Short horizons throughout (0.8 s with a step at 0.1 s) so that the file runs in about a minute.
 """

@@ -1,4 +1,4 @@
-"""Issue 17: `avss tune` on the skyhook FBL (kind `fbl_sky`) with comfort and tyre-load weights.
+"""`avss tune` on the skyhook FBL (kind `fbl_sky`) with comfort and tyre-load weights.
 
 The config checks are instant; the objective, its gradient and the CLI run compile the forward-mode
 closed loop of a 0.6 s horizon (minutes on a loaded 2-core machine), so they are marked slow.
