@@ -1,4 +1,4 @@
-"""Benchmarks of avss_jax (issue 7): `python -m benchmarks.run --quick`.
+"""Benchmarks of avss_jax: `python -m benchmarks.run --quick`.
 
 Every figure is measured next to its baseline in the same process and reported as a ratio,
 because absolute times on a shared machine drift. Timings are medians over repeats, with min and

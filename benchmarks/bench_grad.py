@@ -1,4 +1,4 @@
-"""Workload: the gradient of the tuning objective (issue 6) against one forward simulation.
+"""Workload: the gradient of the tuning objective against one forward simulation.
 
     python -m benchmarks.bench_grad --quick
 
@@ -14,8 +14,8 @@ Measured in one process, next to its baseline:
   plus this process's peak RSS.
 
 Reverse mode (`gradient = "reverse"`, segment-checkpointed `rollout`) is measured with
-`--reverse` only: XLA's CPU compile of the reverse pass of the FBL loop (4th-order nested Lie
-derivative jvps, transposed) took over 5 minutes even on a 0.5 s horizon on this machine.
+`--reverse` only: XLA's CPU compile of the reverse pass of the FBL loop (every sample's
+closed-form Lie derivatives and RK stages, transposed) is long next to the forward one's.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ initialisation shared by both. marq (`avss_jax.lm.Marq`) runs with the row-by-ro
 (`Marq(jacobian="rows")`, what `avss identify` uses) and, for comparison, with `jax.jacfwd`; SciPy
 gets the same residual function and the same row Jacobian (jitted) through host callbacks and up
 to 8 function evaluations per marq iteration. Reports wall time (median after compilation) and
-final cost `0.5 mean(r^2)`, against the issue 7 targets (<= 1 s, >= 1.4x SciPy, cost <= 1.05x
+final cost `0.5 mean(r^2)`, against the targets (<= 1 s, >= 1.4x SciPy, cost <= 1.05x
 SciPy's).
 
     python -m benchmarks.bench_lm [--quick]

@@ -1,4 +1,4 @@
-"""NN predictive control (issue 12): the cost of one 5 s NPC trajectory and of a vmapped batch, next
+"""NN predictive control: the cost of one 5 s NPC trajectory and of a vmapped batch, next
 to exact FBL, and the cost per model instant of the NPC solve. `python -m benchmarks.bench_npc`.
 
 All on the paper scenario (configs/paper.toml: eq (5) bump, default reference), the controllers

@@ -1,4 +1,4 @@
-"""The headline ratios (issue 15): avss_jax against the same loop hand-written with Numba.
+"""The headline ratios: avss_jax against the same loop hand-written with Numba.
 
     python -m benchmarks.bench_numba [--quick]
 
@@ -22,9 +22,8 @@ both sides see the same load.
 
 Every parameter (plant, road, controller, reference) is an argument of the jitted function,
 traced as in `simulate_jit` and a sweep, never a constant that XLA could fold into the program
-(the Numba loops read theirs at run time too). Before session 8 of issue 15, `loop_metrics` and
-the batch closed over them: with them all constant one PID trajectory ran ~1.7x faster than
-with them traced (a scratch measurement; mostly the exact plant's eps = 0 branches folded).
+(the Numba loops read theirs at run time too). Closed over as constants they would let XLA
+fold, mostly the exact plant's eps = 0 branches, and flatter the JAX side.
 
 **Equal J.** The PID loop is not chaotic at these settings: J agrees to ~1e-13 for one run and
 for every mass of the batch. The FBL loop under the bump is: in JAX alone, moving x0 by 1e-15 m

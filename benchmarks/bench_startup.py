@@ -1,4 +1,4 @@
-"""Commands that answer in seconds (issue 15): warm `avss run` against `python -c "import jax"`.
+"""Commands that answer in seconds: warm `avss run` against `python -c "import jax"`.
 
     python -m benchmarks.bench_startup [--quick]
 

@@ -40,7 +40,7 @@ from avss_jax.poles import to_arrays
 from . import target, timed
 
 # FBL with the fast poles of the tests (the paper's eq (39) poles leave the travel limit under
-# the bump, MODEL-NOTES 6; a failed run would stop early and flatter every timing).
+# the bump, `docs/model.md#pole-set`; a failed run would stop early and flatter every timing).
 FBL_POLES = [-30.0, -30.0, -35.0, -35.0]
 
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU check (issue 15), under 5 minutes: the batch benchmark at 1e5 trajectories (PID and FBL,
+# GPU check, under 5 minutes: the batch benchmark at 1e5 trajectories (PID and FBL,
 # 5 s each, `benchmarks/bench_gpu.py`) and a 1e5-scenario sweep (configs/sweep_random.toml,
 # PID and FBL, full 5 s horizon). Needs jax with its CUDA plugin (`pip install -U "jax[cuda12]"`
 # in the same range as pyproject.toml). Results go to ${OUT:-results/gpu}/.
@@ -17,4 +17,4 @@ timeout 150 python -m benchmarks.bench_gpu 100000 --json "$OUT/batch.json"
 start=$(date +%s)
 timeout 150 avss sweep configs/sweep_random.toml --set sweep.n=100000 --chunk-size 16384 \
     --out "$OUT/sweep" --fresh --no-figures 2>&1 | tail -n 8
-echo "sweep wall: $(( $(date +%s) - start )) s (2-core CPU, before issue 15: 10 min 13 s)"
+echo "sweep wall: $(( $(date +%s) - start )) s"

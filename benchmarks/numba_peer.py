@@ -1,4 +1,4 @@
-"""The expert's alternative (issue 15): the same closed loop hand-written with Numba.
+"""The expert's alternative: the same closed loop hand-written with Numba.
 
 The loop of `avss_jax.simulate` with its defaults, written the way someone who knows Numba would:
 six scalar locals for the state, RK4 with one step per 1 ms sample on the exact plant (eps = 0),

@@ -1,4 +1,4 @@
-"""Why the batch loop's speed depends on XLA's CPU instruction set (issue 15): the profile behind
+"""Why the batch loop's speed depends on XLA's CPU instruction set: the profile behind
 the README's "Batch 4096" line.
 
     python -m benchmarks.profile_isa [pid|fbl|both] [B]

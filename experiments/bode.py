@@ -1,5 +1,5 @@
 """Bode magnitudes of the sampled closed loop from road height to body acceleration, travel and
-tyre load (issue 17), from `avss_jax.transmissibility` (autodiff linearisation at rest, exact
+tyre load, from `avss_jax.transmissibility` (autodiff linearisation at rest, exact
 zero-order hold):
 
     python -m experiments.bode OUT [--config configs/sweep_road_class.toml] [--set k=v ...]

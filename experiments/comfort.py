@@ -1,4 +1,4 @@
-"""Ride comfort and road holding against the passive baseline (issue 17):
+"""Ride comfort and road holding against the passive baseline:
 `python -m experiments.comfort` prints the README's comfort table (configs/comfort.toml on the
 eq (5) bump, configs/comfort_iso.toml on ISO 8608 class C at 20 m/s) and the valve budget that
 limits every controller of this actuator on the ISO road."""
