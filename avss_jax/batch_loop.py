@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._x64 import require_x64
 from .controllers import AbstractController, Measurement
 from .metrics import MetricSettings
 from .params import PlantParams
@@ -76,6 +77,7 @@ def loop_metrics(
     `FULL_KEYS`, plus the controller's counters). Vmappable: a batch is
     `eqx.filter_vmap(loop_metrics)`.
     """
+    require_x64("loop_metrics")
     if sim.solver != "rk4" or sim.n_sub != 1 or sim.adaptive:
         raise ValueError("loop_metrics runs the default RK4, one step per sample; use simulate")
     dtype = jnp.result_type(float)
@@ -201,6 +203,7 @@ def batch_metrics(
 
     **Returns:** the dict of `loop_metrics`, each value of shape `(B,)`.
     """
+    require_x64("batch_metrics")
     if sim.solver != "rk4" or sim.n_sub != 1 or sim.adaptive:
         raise ValueError("batch_metrics runs the default RK4, one step per sample; use simulate")
     plant_axes, road_axes, ctrl_axes = axes

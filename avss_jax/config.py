@@ -201,13 +201,24 @@ def _short(value: Any, n: int = 40) -> str:
 def resolve(raw: dict[str, Any], load=None) -> dict[str, Any]:
     """Validate a config dict and fill in every default. Raises `ConfigError`.
 
-    The result is complete: writing it back out reproduces the run.
+    **Arguments:**
+
+    - `raw`: the config as parsed from TOML (sections as in the module docstring).
+    - `load`: reads the NN controllers' model files (default `avss_jax.cli.model_files.load`).
+
+    **Returns:** the resolved config dict. It is complete: writing it back out reproduces the
+    run.
     """
     return resolve_build(raw, load)[0]
 
 
 def resolve_build(raw: dict[str, Any], load=None) -> tuple[dict[str, Any], Scenario]:
-    """`resolve` and `build` in one: the scenario that validation builds is the one returned."""
+    """`resolve` and `build` in one: the scenario that validation builds is the one returned.
+
+    **Arguments:** as `resolve`.
+
+    **Returns:** `(cfg, scenario)`: the resolved config and its `Scenario`.
+    """
     if not isinstance(raw, dict):
         raise ConfigError("config: expected a table")
     for k in raw:
@@ -304,6 +315,14 @@ def build_controller(c: dict, ctx: BuildContext) -> AbstractController:
 
 def build(cfg: dict, load=None) -> Scenario:
     """Turn a resolved config into a `Scenario`.
+
+    **Arguments:**
+
+    - `cfg`: a resolved config (`resolve`).
+    - `load`: reads the NN controllers' model files (below).
+
+    **Returns:** the `Scenario`: plant, design model, road, reference, `Simulator`,
+    `MetricSettings` and the controllers by name.
 
     The controllers' design model is `[plant]` with the smoothing of `PlantParams.smoothed()`,
     overridden key by key by `[model]` (so a sweep or `--set` of `plant.ms` moves the model too,

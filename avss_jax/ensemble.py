@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._x64 import require_x64
 from .metrics import MetricSettings, compute_metrics
 from .params import ParameterError, PlantParams
 from .reference import StepSequence
@@ -56,8 +57,19 @@ class EnsembleSettings(eqx.Module):
 def perturb(
     plant: PlantParams, n: int, rel: float = 1e-9, seed: int = 0
 ) -> tuple[PlantParams, Float[Array, "n 6"]]:
-    """`n` perturbed copies of `plant` (batched along a leading axis) and `n` initial states
-    (module docstring). `rel = 0` gives `n` exact copies at rest."""
+    """`n` perturbed copies of `plant` and `n` initial states (module docstring).
+
+    **Arguments:**
+
+    - `plant`: the nominal plant.
+    - `n`: the number of members.
+    - `rel`: the relative perturbation (every field scaled by `1 + rel z`, `z ~ U(-1, 1)`);
+      `rel = 0` gives `n` exact copies at rest.
+    - `seed`: the seed of the draws (each field has its own stream, keyed by its name).
+
+    **Returns:** `(plants, x0)`: a `PlantParams` whose leaves have a leading axis of `n`, and
+    the `(n, 6)` initial states.
+    """
     fields = [f.name for f in dataclasses.fields(plant) if f.init]
     kp, kx = jax.random.split(jax.random.key(seed))
 
@@ -97,7 +109,14 @@ def evaluate_members(
     sim: Simulator,
     settings: MetricSettings,
 ) -> dict[str, Array]:
-    """The metrics of `compute_metrics` for each member (one vmapped, jitted batch)."""
+    """The metrics of `compute_metrics` for each member (one vmapped, jitted batch).
+
+    **Arguments:** `plants`, `x0` as `perturb` returns them; `road`, `controller`, `reference`,
+    `sim` as `simulate`; `settings`, the `MetricSettings`.
+
+    **Returns:** the dict of `compute_metrics`, each value of shape `(n,)`.
+    """
+    require_x64("evaluate_members")
     return _evaluate_members(plants, x0, road, controller, reference, sim, settings)
 
 

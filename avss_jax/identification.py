@@ -31,6 +31,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
+from ._x64 import require_x64
 from .controllers import AbstractController
 from .controllers.excited import Excited
 from .controllers.pid import PID
@@ -404,6 +405,7 @@ def run_identification(
     """
     from .nniol import NNIOLStructure, fit_nniol
 
+    require_x64("run_identification")
     k_exc, k_ref, k_init = jr.split(key, 3)
     hold, n = settings["hold"], settings["n_samples"]
     exc = jnp.repeat(excitation_signal(k_exc, settings, n), hold)

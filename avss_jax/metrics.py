@@ -172,14 +172,25 @@ def compute_metrics(
 ) -> dict[str, Array]:
     """All metrics of one run (a `Solution`), as a flat dict of scalars (vmappable).
 
-    Keys: `J`, `J_partial` (true for a failed run: J covers only the samples before `k_fail`),
-    `rise_time_s`, `overshoot_pct`, `steady_state_error_pct` (worst step), `control_peak_pct`
-    (peak |u| as % of u_max), `control_rms`, `body_acc_rms`, `body_acc_peak`, `travel_max`,
-    `tyre_deflection_rms`, `tyre_load_ratio_peak`, the comfort and road-holding metrics of the
-    module docstring (`body_acc_wk_rms`, `tyre_load_rms_ratio`, `time_off_ground_s`,
-    `travel_rms`, `travel_limit_use`), `settle_dev`, `meets_rise`, `meets_overshoot`,
-    `meets_requirements`, `status`, `k_fail`, and the controller counters. Every metric covers
-    only the samples before `k_fail` (module docstring).
+    **Arguments:**
+
+    - `sol`: the run, a `Solution` of `simulate`.
+    - `plant`: the plant it ran on (its masses give the static tyre load).
+    - `reference`: the reference it tracked; its steps are the windows of rise time, overshoot
+      and steady-state error.
+    - `settings`: the `MetricSettings`: J's normalisers `y_max`, `u_max` (eq (17)) and the
+      requirements (rise time, overshoot).
+    - `t_final`: the horizon (s), `sim.n_steps * sim.Ts`.
+
+    **Returns:** a dict of scalars. Keys: `J` (eq (17)), `J_partial` (true for a failed run: J
+    covers only the samples before `k_fail`), `rise_time_s`, `overshoot_pct`,
+    `steady_state_error_pct` (worst step), `control_peak_pct` (peak |u| as % of u_max),
+    `control_rms`, `body_acc_rms`, `body_acc_peak`, `travel_max`, `tyre_deflection_rms`,
+    `tyre_load_ratio_peak`, the comfort and road-holding metrics of the module docstring
+    (`body_acc_wk_rms`, `tyre_load_rms_ratio`, `time_off_ground_s`, `travel_rms`,
+    `travel_limit_use`), `settle_dev`, `meets_rise`, `meets_overshoot`, `meets_requirements`,
+    `status`, `k_fail`, and the controller counters. Every metric covers only the samples before
+    `k_fail` (module docstring).
     """
     out = outputs(sol.x, sol.w, plant)
     err = ((sol.y - sol.y_ref) / settings.y_max) ** 2 + (sol.u / settings.u_max) ** 2

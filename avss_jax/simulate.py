@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from ._x64 import require_x64
 from .controllers import AbstractController, Measurement
 from .params import ParameterError, PlantParams, _f, check_positive
 from .plant import travel, vector_field
@@ -228,7 +229,7 @@ def simulate(
     road: AbstractRoad,
     controller: AbstractController,
     reference: StepSequence,
-    sim: Simulator = Simulator(),
+    sim: Simulator | None = None,
     x0: Float[Array, " 6"] | None = None,
 ) -> Solution:
     """Run the sampled closed loop of eqs (6)-(16) under `road`, tracking `reference`.
@@ -243,11 +244,16 @@ def simulate(
     - `road`: the disturbance `w(t)`.
     - `controller`: any `AbstractController`.
     - `reference`: the desired travel `y_ref(t)`.
-    - `sim`: horizon, sample time, solver.
+    - `sim`: horizon, sample time, solver (default `Simulator()`: 5 s at 1 ms, RK4).
     - `x0`: initial state (default: at rest at the origin).
 
     **Returns:** a `Solution`.
+
+    Needs float64 (`jax.config.update("jax_enable_x64", True)`): a one-line `RuntimeError` says
+    so otherwise.
     """
+    require_x64("simulate")
+    sim = Simulator() if sim is None else sim
     x0 = jnp.zeros(6) if x0 is None else jnp.asarray(x0, dtype=float)
     body = loop_body(plant, road, controller, reference, sim)
     xs = scan_inputs(reference, sim)

@@ -57,6 +57,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float
 
+from ._x64 import require_x64
 from .comfort import weighted_rms
 from .controllers.fbl import FBL, lie_derivatives
 from .controllers.fbl_sky import SkyFBL, sky_lie_derivatives
@@ -703,7 +704,21 @@ def tune(
 
     `callback(row)` is called after each evaluation (for progress); `row` has `iteration`,
     `loss`, the mean of each part, `theta` and, with a validation, `val_*` entries.
+
+    **Arguments:**
+
+    - `problem`: the `Problem` (controller, scenarios, reference, simulator, metrics).
+    - `theta0`: the starting parameters (`problem.param`, e.g. log pole magnitudes).
+    - `settings`: the objective's `TuneSettings`.
+    - `optimizer`: an optax transformation (default `make_optimizer()`).
+    - `iterations`, `patience`: when to stop (above).
+    - `callback`: called with each history row.
+    - `validation`: the exact-plant check that selects the result (above).
+
+    **Returns:** a `TuneResult`: `theta0`, the selected `theta`, the `history` rows,
+    `best_iteration`, the selected iterate's `validation` and why the loop `stopped`.
     """
+    require_x64("tune.tune")
     optimizer = optimizer or make_optimizer()
     theta = jnp.asarray(theta0, dtype=float)
     if settings.w_speed > 0:

@@ -47,10 +47,10 @@ def lie_terms(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, ""] | f
 
     `F_d, F_dd, F_v, F_vv` and the derivatives of `Phi` come from
     `plant.smooth_terms_derivatives` and `plant.smooth_sign_derivative`: for a smoothed model
-    (MODEL-NOTES 4) they are exact; for eps = 0 they are those of the exact terms away from
-    their kinks and 0 at them, as the `jvp` of the plant's double `where`. The same values as
+    (`PlantParams.smoothed()`, eps > 0) they are exact; for eps = 0 they are those of the exact
+    terms away from their kinks and 0 at them, as the `jvp` of the plant's double `where`. The same values as
     nested `jax.jvp` of `plant.drift` to rounding (`tests/test_controllers.py`), at ~1/4 of the
-    operations (issue 15).
+    operations, which makes an FBL trajectory faster to compile and run.
 
     **Returns:** a dict with `L` (shape (5,): `[h, Lf h, ..., Lf^4 h]`), `LgLf3h`, and `f4`,
     `dF` (`dF/dt`) for `fbl_sky.sky_lie_derivatives`.
@@ -90,8 +90,14 @@ def lie_derivatives(x: Float[Array, " 6"], model: PlantParams, w: Float[Array, "
     (`lie_terms`).
 
     `f` is the drift of `model` (use a smoothed model: the exact `sqrt|v|` damper term has an
-    infinite derivative at zero velocity, MODEL-NOTES 4), plus the road term `kt w / mu` when a
-    measured `w` is fed forward (eq (10)). `g = [0, 0, 0, 0, 0, Kv / tau]`, eq (9).
+    infinite derivative at zero velocity), plus the road term `kt w / mu` when a measured `w` is
+    fed forward (eq (10)). `g = [0, 0, 0, 0, 0, Kv / tau]`, eq (9).
+
+    **Arguments:**
+
+    - `x`: the state, shape (6,).
+    - `model`: the design model (`PlantParams`, usually `.smoothed()`).
+    - `w`: the road height fed forward (0: none).
 
     **Returns:** `(L, LgLf3h)` with `L` of shape (5,).
     """
@@ -119,8 +125,9 @@ def relative_degree(x: Float[Array, " 6"], model: PlantParams, tol: float = 1e-1
 
 
 def linearising_input(L, Lf4h, g, rd, coeffs, g0, g_floor, u_max, saturate: bool, soft: bool = False):
-    """The FBL law, eq (38) with the tracking law (41), and the guards of MODEL-NOTES 5, shared
-    by every FBL kind: `u = (nu - Lf^4 h) / (Lg Lf^3 h)`, `nu = r^(4) - sum_i a_i e^(i)`.
+    """The FBL law, eq (38) with the tracking law (41), and the guards against the singular
+    `Lg Lf^3 h` near the supply pressure, shared by every FBL kind:
+    `u = (nu - Lf^4 h) / (Lg Lf^3 h)`, `nu = r^(4) - sum_i a_i e^(i)`.
 
     **Arguments:** `L` = `[h, Lf h, Lf^2 h, Lf^3 h]` (computed or measured), `Lf4h`, `g` =
     `Lg Lf^3 h`, `rd` = the prefiltered reference and its 4 derivatives, `coeffs` = `[a3, a2,
@@ -160,7 +167,8 @@ class FBL(AbstractController):
     the configured `poles` (eqs (37), (42)), and `r^(i)` come from the reference `prefilter`.
     The Lie derivatives are those of the (smoothed) design `model`, in closed form (`lie_terms`).
 
-    Guards (MODEL-NOTES 5): `Lg Lf^3 h` goes to 0 as `|x5| -> Ps`, the actuator's force limit.
+    Guards: `Lg Lf^3 h` goes to 0 as `|x5| -> Ps`, the actuator's force limit, where the exact
+    inverse demands more force than the actuator has and diverges at the eq (5) bump.
     - `g_floor` (>= 0): `|Lg Lf^3 h|` is floored at `g_floor` times its value at the origin
       (0 disables the floor);
     - `saturate`: clip `u` to `±u_max`.
@@ -177,7 +185,7 @@ class FBL(AbstractController):
     model: PlantParams
     poles_re: Float[Array, " 4"]
     poles_im: Float[Array, " 4"]
-    prefilter: Prefilter = Prefilter()
+    prefilter: Prefilter = eqx.field(default_factory=Prefilter)  # built per instance: no array at import
     g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
     u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
     saturate: bool = eqx.field(static=True, default=True)
@@ -226,7 +234,8 @@ class FBL(AbstractController):
 class AbstractFBLConfig(AbstractControllerConfig):
     """The `[[controllers]]` keys shared by the exact FBL kinds (`fbl`, `fbl_sky`): the four
     `poles` of eq (42) (numbers or `[re, im]` pairs), the reference `prefilter_pole` (rad/s),
-    the guards of MODEL-NOTES 5 and the road feed-forward; defaults those of `FBL`."""
+    the guards against the singular `Lg Lf^3 h` and the road feed-forward; defaults those of
+    `FBL`."""
 
     # where a swept key lands in the built controller (`avss_jax.config.sweep_targets`)
     SWEEP_PATHS: ClassVar[dict[str, str]] = {"prefilter_pole": "prefilter.pole"}

@@ -85,7 +85,7 @@ class SkyFBL(AbstractController):
     model: PlantParams
     poles_re: Float[Array, " 4"]
     poles_im: Float[Array, " 4"]
-    prefilter: Prefilter = Prefilter()
+    prefilter: Prefilter = eqx.field(default_factory=Prefilter)  # built per instance: no array at import
     g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
     u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
     sky: Float[Array, ""] = eqx.field(converter=_f, default=0.0285)

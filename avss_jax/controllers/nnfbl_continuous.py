@@ -30,6 +30,8 @@ from ._base import AbstractController, AbstractControllerConfig, BuildContext
 from .fbl import lie_derivatives, linearising_input
 from .nnfbl import required_file
 
+PREFILTER_POLE = 80.0  # rad/s, the default reference prefilter of `NNFBLContinuous`
+
 
 class NNFBLContinuous(AbstractController):
     """FBL with network Lie derivatives (module docstring). Fields as `FBL`, plus `nets`."""
@@ -38,7 +40,7 @@ class NNFBLContinuous(AbstractController):
     model: PlantParams
     poles_re: Float[Array, " 4"]
     poles_im: Float[Array, " 4"]
-    prefilter: Prefilter = Prefilter(80.0)
+    prefilter: Prefilter = eqx.field(default_factory=lambda: Prefilter(PREFILTER_POLE))  # no array at import
     g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
     u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
     saturate: bool = eqx.field(static=True, default=True)
@@ -88,7 +90,7 @@ class NNFBLContinuousConfig(AbstractControllerConfig):
 
     model_file: ConfigPath | None = None
     poles: Poles = (-75.0, -75.0, -75.0, -75.0)
-    prefilter_pole: float = float(NNFBLContinuous.prefilter.pole)
+    prefilter_pole: float = PREFILTER_POLE
     g_floor: float = NNFBLContinuous.g_floor
     saturate: bool = NNFBLContinuous.saturate
     u_max: float | None = None

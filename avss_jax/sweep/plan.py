@@ -120,6 +120,14 @@ def _explicit_slots(cfg, spec, base, base_row, names, flat) -> dict[str, list]:
 def plan_sweep(cfg: dict, chunk_size: int | None = None) -> SweepPlan:
     """Parse and validate the sweep of a resolved config and find what each key sets.
 
+    **Arguments:**
+
+    - `cfg`: a resolved config with a `[sweep]` section (`load_config`'s `cfg`).
+    - `chunk_size`: scenarios per chunk (default `sweep.chunk_size`).
+
+    **Returns:** the `SweepPlan`: the scenarios' values (`plan.chunk(i)`), the controllers and
+    what each swept key sets in them; run it with `ChunkRunner(plan)`.
+
     Raises `ConfigError` (one line, naming the key) for a bad spec, a non-physical swept value,
     or a key that is not traced. See the module docstring.
     """

@@ -27,6 +27,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from .._x64 import require_x64
 from ..experiment import evaluate
 from ..simulate import STATUS_NAMES
 from .plan import SweepPlan
@@ -106,6 +107,7 @@ class ChunkRunner:
     """
 
     def __init__(self, plan: SweepPlan, devices=None):
+        require_x64("sweep.ChunkRunner")
         devices = list(jax.devices() if devices is None else devices)
         self.plan = plan
         self.devices = devices
