@@ -1,43 +1,208 @@
-"""avss_jax: the servo-hydraulic quarter-car active suspension of Pedro & Dahunsi (2011) in JAX."""
+"""avss_jax: the servo-hydraulic quarter-car active suspension of Pedro & Dahunsi (2011) in JAX.
 
-from . import _entry, _runtime
+**64-bit floats first.** The plant's states span ~16 orders of magnitude (metres of travel,
+megapascals of pressure, a spool micrometre): float32 loses millimetres of travel. Importing
+avss_jax changes nothing in the process (no `XLA_FLAGS`, no JAX option, no backend, no signal
+handler), so a Python user switches float64 on before running anything:
 
-if _runtime.is_cli():  # the `avss` command: signals end it cleanly, from here on (avss_jax/_entry.py)
-    _entry.install()
-_runtime.configure_isa()  # reproducible CPU arithmetic, before JAX starts (avss_jax/_runtime.py)
-_runtime.configure_loops()  # a closed loop's samples in one compiled function, not ~25 launches
-if _runtime.is_cli():  # the `avss` command: every core as a host device, before JAX starts
-    _runtime.configure_devices()
+```python
+import jax
 
-import jax as _jax  # noqa: E402
+jax.config.update("jax_enable_x64", True)
 
-# MODEL-NOTES 10: the states span ~16 orders of magnitude; float32 loses millimetres of travel.
-_jax.config.update("jax_enable_x64", True)
+import avss_jax as av
 
-from . import plant as plant  # noqa: E402
-from .batch_loop import batch_metrics as batch_metrics  # noqa: E402
-from .batch_loop import loop_metrics as loop_metrics  # noqa: E402
-from .controllers import AbstractController as AbstractController  # noqa: E402
-from .controllers import Measurement as Measurement  # noqa: E402
-from .controllers import OpenLoop as OpenLoop  # noqa: E402
-from .controllers.fbl import FBL as FBL  # noqa: E402
-from .controllers.fbl import lie_derivatives as lie_derivatives  # noqa: E402
-from .controllers.pid import PID as PID  # noqa: E402
-from .controllers.relay import Relay as Relay  # noqa: E402
-from .experiment import evaluate as evaluate  # noqa: E402
-from .experiment import evaluate_jit as evaluate_jit  # noqa: E402
-from .metrics import MetricSettings as MetricSettings  # noqa: E402
-from .metrics import compute_metrics as compute_metrics  # noqa: E402
-from .params import PlantParams as PlantParams  # noqa: E402
-from .reference import Prefilter as Prefilter  # noqa: E402
-from .reference import StepSequence as StepSequence  # noqa: E402
-from .roads import ISO8608 as ISO8608  # noqa: E402
-from .roads import Bump as Bump  # noqa: E402
-from .roads import Flat as Flat  # noqa: E402
-from .roads import Sine as Sine  # noqa: E402
-from .roads import Step as Step  # noqa: E402
-from .simulate import Simulator as Simulator  # noqa: E402
-from .simulate import Solution as Solution  # noqa: E402
-from .simulate import Status as Status  # noqa: E402
-from .simulate import simulate as simulate  # noqa: E402
-from .simulate import simulate_jit as simulate_jit  # noqa: E402
+cfg, scen = av.load_config("configs/paper.toml")
+sol, metrics = av.evaluate_jit(scen.plant, scen.road, scen.controllers["fbl"], scen.reference,
+                               scen.sim, scen.metrics)
+```
+
+The entry points (`simulate`, `evaluate`, `loop_metrics`, `batch_metrics`, `evaluate_members`,
+`tune.tune`, `sweep.ChunkRunner`, the identification) raise a one-line `RuntimeError` saying
+so when float64 is off. The `avss` command (`avss_jax._entry.main`) sets float64, XLA's flags
+and the compilation cache itself, before JAX starts (`avss_jax._runtime`).
+
+The names below are loaded on first use (`__getattr__`): `import avss_jax` costs a few
+milliseconds and imports neither JAX nor NumPy, so that the `avss` command installs its signal
+handlers before the heavy imports (`avss_jax/_entry.py`). `from avss_jax import X` and
+`avss_jax.X` behave as ordinary imports.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import types
+from typing import TYPE_CHECKING
+
+# Public name -> the module that defines it (relative to this package). A module's own name
+# maps to itself: `avss_jax.tune` is the module whose `tune` function runs the tuner, and
+# `avss_jax.sweep` the package of `plan_sweep` and `ChunkRunner`.
+_EXPORTS = {
+    # configs
+    "load_config": None,  # defined below
+    "build": ".config",
+    "resolve": ".config",
+    "resolve_build": ".config",
+    "Scenario": ".config",
+    # plant and signals
+    "PlantParams": ".params",
+    "StepSequence": ".reference",
+    "Prefilter": ".reference",
+    "AbstractRoad": ".roads",
+    "Flat": ".roads",
+    "Bump": ".roads",
+    "Step": ".roads",
+    "Sine": ".roads",
+    "ISO8608": ".roads",
+    "ISO8608Road": ".roads",
+    # simulation and metrics
+    "Simulator": ".simulate",
+    "Solution": ".simulate",
+    "Status": ".simulate",
+    "simulate": ".simulate",
+    "simulate_jit": ".simulate",
+    "evaluate": ".experiment",
+    "evaluate_jit": ".experiment",
+    "MetricSettings": ".metrics",
+    "compute_metrics": ".metrics",
+    "loop_metrics": ".batch_loop",
+    "batch_metrics": ".batch_loop",
+    # controllers
+    "AbstractController": ".controllers",
+    "Measurement": ".controllers",
+    "OpenLoop": ".controllers",
+    "Passive": ".controllers",
+    "PID": ".controllers.pid",
+    "Relay": ".controllers.relay",
+    "FBL": ".controllers.fbl",
+    "lie_derivatives": ".controllers.fbl",
+    "SkyFBL": ".controllers.fbl_sky",
+    "NNFBL": ".controllers.nnfbl",
+    "NNFBLContinuous": ".controllers.nnfbl_continuous",
+    "NPC": ".controllers.npc",
+    # ensembles, sweeps, tuning, identification
+    "EnsembleSettings": ".ensemble",
+    "perturb": ".ensemble",
+    "evaluate_members": ".ensemble",
+    "plan_sweep": ".sweep",
+    "ChunkRunner": ".sweep",
+    "TuneSettings": ".tune",
+    "run_identification": ".identification",
+}
+_MODULES = ("plant", "ensemble", "sweep", "tune", "identification", "config", "controllers")
+
+__all__ = sorted([*_EXPORTS, *_MODULES])
+
+
+def load_config(path: str, sets: list[str] | None = None):
+    """Read a TOML experiment config (`configs/*.toml`), apply `--set`-style overrides and
+    validate it, as `avss run CONFIG --set KEY=VALUE` does (`avss_jax.cli.common.read_config`).
+
+    **Arguments:**
+
+    - `path`: the TOML file. Relative model-file paths in it are taken relative to its folder.
+    - `sets`: overrides, each `"dotted.key=VALUE"` (e.g. `"plant.ms=320"`), applied in order.
+
+    **Returns:** `(cfg, scenario)`: the resolved config (a dict with every default filled in:
+    written back out, it reproduces the run) and the `Scenario` built from it (`build`): plant,
+    design model, road, reference, `Simulator`, `MetricSettings` and controllers by name.
+
+    Raises `ConfigError` (a bad value, naming its key) or `UserError` (a missing or unreadable
+    file), each with a one-line message.
+    """
+    from .cli.common import read_config
+
+    return read_config(path, sets, scenario=True)
+
+
+def __getattr__(name: str):
+    if name in _MODULES:
+        return importlib.import_module(f".{name}", __name__)
+    where = _EXPORTS.get(name)
+    if where is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(where, __name__), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
+
+def _function_over_module(name: str) -> property:
+    """`avss_jax.<name>` as the function `<name>` of the module `avss_jax.<name>`, which the
+    import system would otherwise bind there once that module loads (a lazy name never wins
+    over a bound attribute)."""
+
+    def get(self):
+        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
+
+    def ignore(self, value):  # the import system binding the submodule: the function keeps the name
+        pass
+
+    return property(get, ignore)
+
+
+class _Package(types.ModuleType):
+    """This package's module type: `simulate` names the function, not its module."""
+
+    simulate = _function_over_module("simulate")
+
+
+sys.modules[__name__].__class__ = _Package
+
+
+if TYPE_CHECKING:  # the same names, for type checkers and editors
+    from . import config as config
+    from . import controllers as controllers
+    from . import ensemble as ensemble
+    from . import identification as identification
+    from . import plant as plant
+    from . import sweep as sweep
+    from . import tune as tune
+    from .batch_loop import batch_metrics as batch_metrics
+    from .batch_loop import loop_metrics as loop_metrics
+    from .config import Scenario as Scenario
+    from .config import build as build
+    from .config import resolve as resolve
+    from .config import resolve_build as resolve_build
+    from .controllers import AbstractController as AbstractController
+    from .controllers import Measurement as Measurement
+    from .controllers import OpenLoop as OpenLoop
+    from .controllers import Passive as Passive
+    from .controllers.fbl import FBL as FBL
+    from .controllers.fbl import lie_derivatives as lie_derivatives
+    from .controllers.fbl_sky import SkyFBL as SkyFBL
+    from .controllers.nnfbl import NNFBL as NNFBL
+    from .controllers.nnfbl_continuous import NNFBLContinuous as NNFBLContinuous
+    from .controllers.npc import NPC as NPC
+    from .controllers.pid import PID as PID
+    from .controllers.relay import Relay as Relay
+    from .ensemble import EnsembleSettings as EnsembleSettings
+    from .ensemble import evaluate_members as evaluate_members
+    from .ensemble import perturb as perturb
+    from .experiment import evaluate as evaluate
+    from .experiment import evaluate_jit as evaluate_jit
+    from .identification import run_identification as run_identification
+    from .metrics import MetricSettings as MetricSettings
+    from .metrics import compute_metrics as compute_metrics
+    from .params import PlantParams as PlantParams
+    from .reference import Prefilter as Prefilter
+    from .reference import StepSequence as StepSequence
+    from .roads import ISO8608 as ISO8608
+    from .roads import AbstractRoad as AbstractRoad
+    from .roads import Bump as Bump
+    from .roads import Flat as Flat
+    from .roads import ISO8608Road as ISO8608Road
+    from .roads import Sine as Sine
+    from .roads import Step as Step
+    from .simulate import Simulator as Simulator
+    from .simulate import Solution as Solution
+    from .simulate import Status as Status
+    from .simulate import simulate as simulate
+    from .simulate import simulate_jit as simulate_jit
+    from .sweep import ChunkRunner as ChunkRunner
+    from .sweep import plan_sweep as plan_sweep
+    from .tune import TuneSettings as TuneSettings

@@ -1,6 +1,8 @@
 """The `avss` command's entry point (`[project.scripts]`, and `python -m avss_jax.cli`) and its
-signal handling. Standard library only: `avss_jax/__init__.py` calls `install` before it imports
-JAX or NumPy, when this process is the command (`_runtime.is_cli`).
+signal handling. Standard library only at import (`import avss_jax` and `import avss_jax.cli`
+import neither JAX nor NumPy), so `main` installs the handlers before any heavy import, then sets
+up the process (`avss_jax._runtime`: `XLA_FLAGS`, before JAX's backend starts), then runs
+`avss_jax.cli.main`.
 
 Python's own SIGINT handler raises `KeyboardInterrupt` wherever the main thread happens to be: in
 the middle of importing JAX (a half-imported module: ImportErrors, aborts, segfaults), or inside
@@ -22,8 +24,8 @@ SIGHUP met the same fate. So the command's handlers never raise:
 
 A signal during the work therefore gives what it gave before (exit 130 or 128 + N, the temporary
 folder removed, an earlier output folder untouched), and the same during start-up. Only the
-interpreter's own start-up, before the first line of `avss_jax` runs (a few tens of ms), keeps
-Python's default behaviour. `cli.main([...])` called from Python (no `install`) keeps raising
+interpreter's own start-up, before `main` runs (a few tens of ms), keeps Python's default
+behaviour. `cli.main([...])` called from Python (no `install`) keeps raising
 `KeyboardInterrupt` / `Terminated`, for its caller to handle.
 """
 
@@ -127,9 +129,17 @@ def _kill_children() -> None:
 
 
 def main() -> int:
-    """The `avss` console script: the signal handlers (if `avss_jax/__init__.py` has not
-    installed them already), then `avss_jax.cli.main`."""
+    """The `avss` console script (and `python -m avss_jax.cli`): the signal handlers, then this
+    process's set-up as the command (`_runtime.configure_xla(devices=True)`: the instruction
+    set, small loops and one host device per core in `XLA_FLAGS`, before JAX's backend starts),
+    then `avss_jax.cli.main`, which switches float64 and the compilation cache on.
+
+    **Returns:** the exit code of `avss_jax.cli.main`."""
     install()
+    from . import _runtime
+
+    _runtime.mark_command()
+    _runtime.configure_xla(devices=True)
     from .cli import main as cli_main
 
     return cli_main()

@@ -1,49 +1,58 @@
-"""Process set-up (issues 11, 15): XLA's CPU instruction set and small-loop compilation, every core
-as a host device, and JAX's persistent compilation cache. Edge code, called by
-`avss_jax/__init__.py` and `cli.main`.
+"""Process set-up of the `avss` command: XLA's CPU instruction set and small-loop compilation,
+every core as a host device, float64, and JAX's persistent compilation cache. Edge code, called
+by the command's entry point (`avss_jax/_entry.py: main`, which is also `python -m avss_jax.cli`)
+before JAX's backend starts, by `cli.main`, and by the tests' `conftest.py`. `import avss_jax`
+calls none of it: a Python user's process is theirs (the package docstring says what to set).
+Standard library only at import.
 
-- **Instruction set (every process that imports avss_jax).** The closed loops through the
-  eq (5) bump are chaotic (README, "Chaos"): a last-bit difference in the compiled arithmetic
-  moves a nominal metric by up to its ensemble spread. XLA compiles for the host's instruction
-  set, so AVX2+FMA and AVX-512 machines round differently, and a number measured on one machine
-  was another draw on the next (measured: `fbl_fast` overshoot 3.32 % on the machine that wrote
-  the README of session 3, 8.03 % on an AVX2 machine, 3.47 % capped at AVX and 2.79 % at SSE4.2,
-  same code). `configure_isa` therefore caps XLA's CPU code generation at SSE4.2
-  (`--xla_cpu_max_isa=SSE4_2`), which every x86-64 CPU of the last 15 years has, and which has
-  no fused multiply-add, so that the same code gives the same bits on any of them: the README's
-  numbers are then those of any x86-64 machine. It must act before the JAX backend starts, so
-  import avss_jax before running any JAX computation. `AVSS_XLA_ISA=native` (or `AVX2`,
-  `AVX512`, ...) lifts the cap, for speed (measured: `avss sweep configs/sweep_mass.toml` took
-  19.7 s native and 20.5 s capped, compile included); an `--xla_cpu_max_isa` already in
-  `XLA_FLAGS` wins. Not applied on other architectures (ARM results are their own).
+- **Instruction set.** XLA compiles for the host's CPU (native: AVX2+FMA, AVX-512, ...), the
+  default. The closed loops through the eq (5) bump are chaotic (README, "Chaos"): a last-bit
+  difference in the compiled arithmetic moves a nominal metric by up to its ensemble spread, so
+  AVX2+FMA and AVX-512 machines give different draws of the same metric (measured: `fbl_fast`
+  overshoot 3.32 % on one machine, 8.03 % on an AVX2 machine, 3.47 % capped at AVX and 2.79 %
+  at SSE4.2, same code). `AVSS_XLA_ISA=SSE4_2` caps XLA's CPU code generation
+  (`--xla_cpu_max_isa=SSE4_2`) at an instruction set that every x86-64 CPU of the last 15 years
+  has and that has no fused multiply-add, so the same code gives the same bits on any of them
+  (the README's reference numbers are computed so); `AVSS_XLA_ISA=AVX` (or another of `ISAS`)
+  caps at that set. Native is faster for batches (measured: `avss sweep
+  configs/sweep_mass.toml` 19.7 s native, 20.5 s at SSE4.2, compile included). An
+  `--xla_cpu_max_isa` already in `XLA_FLAGS` wins; a cap is not applied on other architectures
+  (ARM results are their own); a value that is neither `native` nor one of `ISAS` is a user
+  error of the command (one line, exit 2).
 
-- **Small loops in one function (every process that imports avss_jax).** XLA's CPU runtime
-  launches each kernel of a `while` body once per iteration (~70-80 ns each, ~25 kernels per
-  sample of a closed loop), so a single 5000-sample trajectory cost ~10 ms of launches against
-  ~1 ms of arithmetic in a hand-written Numba loop. XLA compiles a `while` whose body accesses
-  fewer bytes per iteration than `xla_cpu_small_while_loop_byte_threshold` (default 1024) into
-  one function instead, with no launch per kernel; `configure_loops` raises that threshold to
-  `LOOP_BYTES` (1 MiB: one trajectory, an ensemble, a small sweep chunk; not a large batch,
-  whose kernels are long enough to pay their launch and which keeps the runtime's scheduling).
-  Measured (`benchmarks/bench_numba.py`): one PID trajectory 11.5 -> 2.5 ms, one FBL trajectory
-  22 -> 3.1 ms, every output bit the same (the arithmetic is unchanged; `avss run` of the paper,
-  open-loop and comfort configs byte-identical). A threshold already in `XLA_FLAGS` wins
-  (`--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024` restores XLA's).
-- **Host devices.** The XLA CPU backend is one device unless
+- **Small loops in one function.** XLA's CPU runtime launches each kernel of a `while` body once
+  per iteration (~70-80 ns each, ~25 kernels per sample of a closed loop), so a single
+  5000-sample trajectory cost ~10 ms of launches against ~1 ms of arithmetic in a hand-written
+  Numba loop. XLA compiles a `while` whose body accesses fewer bytes per iteration than
+  `xla_cpu_small_while_loop_byte_threshold` (default 1024) into one function instead, with no
+  launch per kernel; `configure_loops` raises that threshold to `LOOP_BYTES` (1 MiB: one
+  trajectory, an ensemble, a small sweep chunk; not a large batch, whose kernels are long enough
+  to pay their launch and which keeps the runtime's scheduling). Measured
+  (`benchmarks/bench_numba.py`): one PID trajectory 11.5 -> 2.5 ms, one FBL trajectory 22 ->
+  3.1 ms, every output bit the same (the arithmetic is unchanged). A threshold already in
+  `XLA_FLAGS` wins (`--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024`
+  restores XLA's).
+
+- **Host devices (the command only).** The XLA CPU backend is one device unless
   `--xla_force_host_platform_device_count` says otherwise, and the flag is read once, when the
-  backend starts, which `import avss_jax` does (Module defaults are arrays). So when this process
-  is the `avss` command (`is_cli`: the `avss` script, or `python -m avss_jax.cli`),
-  `avss_jax/__init__.py` calls `configure_devices` before anything else: `XLA_FLAGS` gets one
-  device per core this process may run on (`os.sched_getaffinity`, so a SLURM or `taskset` CPU
-  set is respected; `os.cpu_count()` elsewhere). `AVSS_HOST_DEVICES=N` picks N instead; a
-  device count already in `XLA_FLAGS` is left alone. The setting is in the environment, so the
-  multi-process re-execution of `avss sweep` inherits it. `cli.main([...])` called from Python
-  uses whatever JAX already runs on.
-- **Compilation cache.** `configure_cache` (called by `cli.main`) switches JAX's persistent
-  cache on in `$XDG_CACHE_HOME/avss_jax` (default `~/.cache/avss_jax`), for every compile
-  (`jax_persistent_cache_min_compile_time_secs = 0`), so a second `avss run` of the same config
-  loads its executables instead of compiling them. `AVSS_JAX_CACHE=0` (or `off`) switches it
-  off, `AVSS_JAX_CACHE=/a/folder` moves it; a `JAX_COMPILATION_CACHE_DIR` the user set wins.
+  backend starts. `configure_devices` gives `XLA_FLAGS` one device per core this process may
+  run on (`os.sched_getaffinity`, so a SLURM or `taskset` CPU set is respected; `os.cpu_count()`
+  elsewhere). `AVSS_HOST_DEVICES=N` picks N instead (a bad value is a user error); a device
+  count already in `XLA_FLAGS` is left alone. `cli.main([...])` called from Python uses
+  whatever devices JAX has.
+
+- **float64.** `enable_x64` sets `jax_enable_x64`: the states span ~16 orders of magnitude and
+  float32 loses millimetres of travel (`avss_jax._x64`).
+
+- **Compilation cache (the command only).** `configure_cache` (called by `cli.main` in the
+  command) switches JAX's persistent cache on in `$XDG_CACHE_HOME/avss_jax` (default
+  `~/.cache/avss_jax`), for every compile (`jax_persistent_cache_min_compile_time_secs = 0`), so
+  a second `avss run` of the same config loads its executables instead of compiling them.
+  `AVSS_JAX_CACHE=0` (or `off`) switches it off, `AVSS_JAX_CACHE=/a/folder` moves it; a
+  `JAX_COMPILATION_CACHE_DIR` the user set wins.
+
+The `XLA_FLAGS` settings act only before the backend starts: each is skipped (and `describe`
+says so) when JAX already runs in the process.
 """
 
 from __future__ import annotations
@@ -53,7 +62,8 @@ import sys
 
 ISA_ENV = "AVSS_XLA_ISA"
 ISA_FLAG = "--xla_cpu_max_isa"
-DEFAULT_ISA = "SSE4_2"
+DEFAULT_ISA = "native"  # no `--xla_cpu_max_isa`: XLA compiles for this CPU
+REPRODUCIBLE_ISA = "SSE4_2"  # the cap that gives the same bits on any x86-64
 ISAS = ("SSE4_2", "AVX", "AVX2", "AVX512", "AVX512_VNNI", "AVX512_BF16", "AMX", "AMX_FP16")
 LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
 LOOP_BYTES = 1 << 20
@@ -61,10 +71,9 @@ EXTRA_FLAG = "--xla_backend_extra_options"
 DEVICES_ENV = "AVSS_HOST_DEVICES"
 CACHE_ENV = "AVSS_JAX_CACHE"
 FLAG = "--xla_force_host_platform_device_count"
-MARK_ENV = "AVSS_CLI_PROCESS"  # set by `configure_devices`, read by `is_cli` after a re-exec
-FROM_ENV = "AVSS_CLI_DEVICES_FROM"  # where the device count came from, for the re-exec's line
 
-# What was decided, for the line the command prints (`describe`).
+# What was decided, for the line the command prints (`describe`), and whether this process is
+# the `avss` command (`mark_command`).
 STATE: dict = {}
 
 
@@ -76,44 +85,63 @@ def cores() -> int:
         return os.cpu_count() or 1
 
 
+def mark_command() -> None:
+    """Record that this process is the `avss` command (called by its entry point,
+    `avss_jax._entry.main`): it then owns the process (devices, cache, quick exit)."""
+    STATE["command"] = True
+
+
 def is_cli() -> bool:
-    """True when this process was started as the `avss` command (or is its re-execution for
-    several processes, which inherits `MARK_ENV`)."""
-    if os.environ.get(MARK_ENV) == "1" or (sys.argv and os.path.basename(sys.argv[0]) == "avss"):
-        return True
-    argv = list(getattr(sys, "orig_argv", []))
-    return any(argv[i : i + 2] == ["-m", "avss_jax.cli"] for i in range(len(argv)))
+    """True when this process is the `avss` command (`mark_command`), not a Python caller of
+    `cli.main([...])`."""
+    return bool(STATE.get("command"))
+
+
+def jax_running() -> bool:
+    """JAX's backend has started in this process (the `XLA_FLAGS` settings no longer act)."""
+    xb = sys.modules.get("jax._src.xla_bridge")
+    return xb is not None and xb.backends_are_initialized()
+
+
+def configure_xla(devices: bool = False) -> None:
+    """`configure_isa` and `configure_loops`, and with `devices` `configure_devices`: the
+    `XLA_FLAGS` of this process, before its JAX backend starts. Once per process (later calls do
+    nothing). Called by the command's entry point (`devices=True`), by `cli.main` and by the
+    tests' `conftest.py`."""
+    if STATE.get("xla"):
+        return
+    STATE["xla"] = True
+    configure_isa()
+    configure_loops()
+    if devices:
+        configure_devices()
 
 
 def configure_isa() -> None:
-    """Cap XLA's CPU instruction set (module docstring). Records what it did in `STATE["isa"]`;
-    a bad `AVSS_XLA_ISA` is recorded and reported by `cli.main` as a user error."""
+    """Cap XLA's CPU instruction set when `AVSS_XLA_ISA` names one of `ISAS` (module
+    docstring); native otherwise. Records what it did in `STATE["isa"]`; a bad `AVSS_XLA_ISA`
+    is recorded in `STATE["error"]` and reported by `cli.main` as a user error."""
     import platform
 
     flags = os.environ.get("XLA_FLAGS", "")
     if ISA_FLAG in flags:
         STATE["isa"] = flags.split(ISA_FLAG + "=", 1)[-1].split()[0] + " (from XLA_FLAGS)"
         return
-    want = os.environ.get(ISA_ENV, "").strip() or DEFAULT_ISA
-    if want.lower() == "native":
-        STATE["isa"] = f"native ({ISA_ENV})"
+    want = os.environ.get(ISA_ENV, "").strip()
+    if not want or want.lower() == "native":
+        STATE["isa"] = "native" if not want else f"native ({ISA_ENV})"
         return
     if want.upper() not in ISAS:
         STATE["error"] = f"{ISA_ENV}: expected native or one of {', '.join(ISAS)}, got {want!r}"
         return
     if platform.machine().lower() not in ("x86_64", "amd64"):
-        STATE["isa"] = f"native ({platform.machine()})"
+        STATE["isa"] = f"native ({platform.machine()}: {ISA_ENV} applies to x86-64 only)"
         return
-    if _jax_running():
-        STATE["isa"] = "native (JAX was already running: import avss_jax first)"
+    if jax_running():
+        STATE["isa"] = f"native (JAX was already running: {ISA_ENV} not applied)"
         return
     os.environ["XLA_FLAGS"] = f"{flags} {ISA_FLAG}={want.upper()}".strip()
-    STATE["isa"] = want.upper()
-
-
-def _jax_running() -> bool:
-    xb = sys.modules.get("jax._src.xla_bridge")
-    return xb is not None and xb.backends_are_initialized()
+    STATE["isa"] = f"{want.upper()} ({ISA_ENV})"
 
 
 def configure_loops() -> None:
@@ -121,7 +149,7 @@ def configure_loops() -> None:
     `LOOP_OPTION=LOOP_BYTES` to `--xla_backend_extra_options` in `XLA_FLAGS`, after any options
     already there, unless `LOOP_OPTION` is already set or JAX already runs."""
     flags = os.environ.get("XLA_FLAGS", "").split()
-    if any(LOOP_OPTION in f for f in flags) or _jax_running():
+    if any(LOOP_OPTION in f for f in flags) or jax_running():
         return
     opt = f"{LOOP_OPTION}={LOOP_BYTES}"
     at = [i for i, f in enumerate(flags) if f.startswith(EXTRA_FLAG + "=")]
@@ -135,10 +163,11 @@ def configure_loops() -> None:
 def configure_devices() -> None:
     """Ask for one XLA host device per core (module docstring). Must run before the JAX backend
     starts; a bad `AVSS_HOST_DEVICES` is recorded and reported by `cli.main` as a user error."""
-    os.environ[MARK_ENV] = "1"
     flags = os.environ.get("XLA_FLAGS", "")
     if FLAG in flags:
-        STATE["devices_from"] = os.environ.get(FROM_ENV, "XLA_FLAGS")
+        STATE["devices_from"] = "XLA_FLAGS"
+        return
+    if jax_running():
         return
     want = os.environ.get(DEVICES_ENV, "").strip()
     if want:
@@ -154,7 +183,14 @@ def configure_devices() -> None:
         n = cores()
         STATE["devices_from"] = "all cores"
     os.environ["XLA_FLAGS"] = f"{flags} {FLAG}={n}".strip()
-    os.environ[FROM_ENV] = STATE["devices_from"]
+
+
+def enable_x64() -> None:
+    """Switch JAX's float64 on (`jax_enable_x64`; module docstring). Imports JAX; starts no
+    backend."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
 
 
 def cache_dir() -> str | None:
@@ -193,7 +229,8 @@ def configure_cache() -> None:
 
 
 def describe() -> str:
-    """One line: the devices JAX runs on and where they came from, and the cache."""
+    """One line: the devices JAX runs on and where they came from, the instruction set and the
+    compilation cache. Starts JAX's backend."""
     import jax
 
     devs = jax.local_devices()
@@ -206,8 +243,8 @@ def describe() -> str:
         how = f" (all {cores()} cores; {DEVICES_ENV}=N to change)"
     elif src is not None:
         how = f" (from {src})"
-    else:
-        how = " (JAX was already running in this process)"
+    else:  # `cli.main([...])` called from Python: the devices are the caller's
+        how = " (as JAX was set up in this process)"
     cache = STATE.get("cache")
     c = f"compilation cache {cache} ({CACHE_ENV}=0 to switch off)" if cache else "compilation cache off"
     if STATE.get("cache_error"):
@@ -216,5 +253,7 @@ def describe() -> str:
     if kind == "cpu" and STATE.get("isa"):
         isa = f", instruction set {STATE['isa']}"
         if STATE["isa"] == DEFAULT_ISA:
-            isa += f" (same bits on any x86-64; {ISA_ENV}=native: faster batches, bits of this CPU)"
+            isa += f" ({ISA_ENV}={REPRODUCIBLE_ISA}: the same bits on any x86-64)"
+        elif STATE["isa"].startswith(REPRODUCIBLE_ISA):
+            isa = isa[:-1] + ": the same bits on any x86-64)"
     return f"jax {jax.__version__} on {n} {kind} device(s){how}{isa}; {c}"

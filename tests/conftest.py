@@ -1,10 +1,13 @@
-import jax
 import numpy as np
 import pytest
 
-import avss_jax  # noqa: F401  (before any JAX computation: it caps XLA's CPU instruction set)
+from avss_jax import _runtime
 
-jax.config.update("jax_enable_x64", True)
+# The process as the `avss` command sets it up (avss_jax/_runtime.py), before JAX's backend
+# starts: the small-loop threshold in XLA_FLAGS (the instruction set native unless AVSS_XLA_ISA
+# says otherwise) and float64. `import avss_jax` itself changes nothing.
+_runtime.configure_xla()
+_runtime.enable_x64()
 
 
 @pytest.fixture(autouse=True)

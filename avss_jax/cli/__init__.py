@@ -7,6 +7,9 @@ paths in it have their control characters escaped, `avss_jax.schema.esc`). SIGIN
 the temporary folder is removed; the first signal decides, later ones are ignored. The command's
 handlers are installed before JAX is imported and never raise (avss_jax/_entry.py).
 
+Importing this package imports the standard library only (`__getattr__` loads the rest on first
+use): `python -m avss_jax.cli` imports it before its entry point installs the signal handlers.
+
 Output folders (`AtomicDir`): everything is written into `.avss-tmp-PID-XXXX/` beside `--out`,
 which becomes `--out` only when complete. A folder written by avss carries a `.avss` marker: a
 regular file holding what avss wrote in it (its name and version and a random run id;
@@ -21,27 +24,45 @@ marker is removed by the next run into the same parent; any other `.avss-tmp-*` 
 from __future__ import annotations
 
 import argparse
+import importlib
 import signal
 import sys
 import tempfile as tempfile  # noqa: F401  (the tests patch cli.tempfile.mkdtemp)
 import threading
 
 from .. import _entry
-from ..schema import ConfigError, esc
-from . import identify, run, sweep, tune
-from .common import AtomicDir as AtomicDir
-from .common import Terminated as Terminated
-from .common import UserError as UserError
-from .common import _version as _version
-from .common import check_out as check_out
-from .common import metrics_to_json as metrics_to_json
-from .common import read_config as read_config
-from .common import to_jsonable as to_jsonable
-from .common import write_toml as write_toml
 
 # The subcommands, one module each: `add_parser(subparsers)` and `run(args) -> int` (raising
-# `UserError`/`ConfigError` for the user's mistakes).
-COMMANDS = {"run": run, "identify": identify, "sweep": sweep, "tune": tune}
+# `UserError`/`ConfigError` for the user's mistakes). Imported by `make_parser`, not here:
+# `python -m avss_jax.cli` imports this package before `_entry.main` installs the signal
+# handlers, so it imports the standard library only (JAX, NumPy and the configs come later).
+COMMAND_NAMES = ("run", "identify", "sweep", "tune")
+
+# `cli.X` for the helpers of `cli.common`, loaded on first use (see `COMMAND_NAMES`).
+_COMMON = (
+    "AtomicDir",
+    "Terminated",
+    "UserError",
+    "_version",
+    "check_out",
+    "metrics_to_json",
+    "read_config",
+    "to_jsonable",
+    "write_toml",
+)
+
+
+def __getattr__(name: str):
+    if name in _COMMON:
+        return getattr(importlib.import_module(".common", __name__), name)
+    if name in (*COMMAND_NAMES, "common"):
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def commands() -> dict:
+    """The subcommand modules by name (`COMMAND_NAMES`)."""
+    return {n: importlib.import_module(f".{n}", __name__) for n in COMMAND_NAMES}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -55,9 +76,11 @@ class _Parser(argparse.ArgumentParser):
 
 def make_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="avss", description=__doc__.splitlines()[0])
+    from .common import _version
+
     parser.add_argument("--version", action="version", version=f"avss {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for module in COMMANDS.values():
+    for module in commands().values():
         module.add_parser(sub)
     return parser
 
@@ -68,6 +91,8 @@ CHECK_OUT = ("run", "identify", "tune")
 
 
 def _raise_terminated(signum, frame):
+    from .common import Terminated
+
     raise Terminated(signum)
 
 
@@ -94,18 +119,36 @@ def _other_threads() -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """The `avss` entry point. **Returns:** the exit code (0, 2 for a user error, 130 for
-    SIGINT, 128 + N for SIGTERM/SIGHUP); `--help`, `--version` and argument errors return
-    argparse's code instead of raising `SystemExit`.
+    """The `avss` entry point.
+
+    **Arguments:**
+
+    - `argv`: the arguments after `avss` (default: this process's command line).
+
+    **Returns:** the exit code (0, 2 for a user error, 130 for SIGINT, 128 + N for
+    SIGTERM/SIGHUP); `--help`, `--version` and argument errors return argparse's code instead of
+    raising `SystemExit`.
+
+    Sets up the process it runs in (`avss_jax._runtime`): the instruction set and small-loop
+    threshold in `XLA_FLAGS` when JAX's backend has not started yet, and float64
+    (`jax_enable_x64`), which the results need. Called from Python, it leaves the devices, the
+    compilation cache and the signal handlers to its caller (the `avss` command's entry point,
+    `avss_jax._entry.main`, sets them).
 
     A finished `avss run` process (the command itself, `argv` from its command line) ends at
     once after the `atexit` handlers: the interpreter's teardown of JAX's objects and modules was
-    ~0.2 s of a ~3 s open-loop run (issue 15), and nothing is left to write by then."""
+    ~0.2 s of a ~3 s open-loop run, and nothing is left to write by then."""
+    from .. import _runtime
+
+    _runtime.configure_xla()  # before the parser's imports; nothing if the entry point did it
     parser = make_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    from ..schema import ConfigError, esc
+    from .common import Terminated, UserError, check_out
+
     handlers = {}
     # The `avss` command's own handlers (avss_jax/_entry.py) end the process on a signal without
     # raising; `main([...])` called from Python raises `KeyboardInterrupt` / `Terminated` instead.
@@ -113,17 +156,16 @@ def main(argv: list[str] | None = None) -> int:
         for s in (signal.SIGTERM, signal.SIGHUP):
             handlers[s] = signal.signal(s, _raise_terminated)
     try:
-        from .. import _runtime
-
         if _runtime.STATE.get("error"):
             raise UserError(_runtime.STATE["error"])
+        _runtime.enable_x64()
         if _runtime.is_cli():  # not for `main([...])` called from Python: its JAX is the caller's
             _runtime.configure_cache()
         if args.command in CHECK_OUT and hasattr(args, "out"):
             check_out(args.out)
         if args.command != "sweep":  # `avss sweep` says it once its processes have joined
             print(f"[avss {args.command}] {_runtime.describe()}", flush=True)
-        rc = COMMANDS[args.command].run(args)
+        rc = commands()[args.command].run(args)
         if args.command == "run" and rc == 0 and argv is None:
             _quick_exit(rc)
         return rc
