@@ -10,10 +10,13 @@ compares a published block with a fresh rendering under the section's `Policy`:
   change in the last bit of the arithmetic, which moves a contracting loop by ~1e-15 relative,
   passes, and a changed digit fails.
 - **chaotic** (the closed loops through the eq (5) bump that amplify a 1e-14 change to
-  millimetres): the words are equal (the verdicts `met`/`fragile`/`not met`, `yes`/`no`, the
-  statuses), and a cell `x [min, max]` (a nominal run and its ensemble's spread) lies inside the
-  published spread widened by its own width, both ways. Other numbers there are one draw of the
-  chaos and are not compared.
+  millimetres, so that another instruction set is another draw): the words are equal
+  (`yes`/`no`, the statuses, the claims in prose); a count of members or scenarios meeting the
+  requirements (`k/n`, `k of n`) lies within three binomial standard deviations (plus one) of
+  the published count, and the verdict after it (`met`/`fragile`/`not met`) is the count's; a
+  cell `x [min, max]` (a nominal run and its ensemble) overlaps the published one when both are
+  widened by their own width. Other numbers there are one draw of the chaos and are not
+  compared.
 - **free** (a tuner's path through a chaotic loop: the poles it stops at): nothing is compared;
   the claims about it (meets the requirements, descends) are asserted on the run's
   `results.json` by `tests/test_reproduce.py`.
@@ -26,14 +29,15 @@ from __future__ import annotations
 
 import dataclasses
 import glob
+import math
 import os
 import re
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 README = os.path.join(ROOT, "README.md")
 _BLOCK = re.compile(r"<!-- reproduce:(\w+) -->\n(?:(.*?)\n)?<!-- /reproduce:\1 -->", re.S)
-# a number that is not part of a name (`n_sub1`, `x2`, `Lf^4` stay words)
-_NUM = re.compile(r"(?<![\w.^])[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?(?![\w])")
+# a number that is not part of a name (`n_sub1`, `x2`, `Lf^4` stay words; `1.6x` is a number)
+_NUM = re.compile(r"(?<![\w^])(?<!\d\.)[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?(?!\d)")
 
 
 def block_files(root: str = ROOT) -> list[str]:
@@ -131,27 +135,42 @@ def _exact(old: str, new: str) -> str | None:
     return None
 
 
-def _spread(nums: list[str]) -> tuple[float, float, float] | None:
-    """`(nominal, min, max)` of a cell `x [min, max]`."""
+_COUNT = re.compile(r"(?<![\w.])(\d+)\s*(?:/|of)\s*(\d+)(?![\w.])")
+_VERDICT = re.compile(r"(\d+/\d+): (?:not met|fragile|met)")
+
+
+def _range(nums: list[str]) -> tuple[float, float] | None:
+    """The hull of a cell `x [min, max]` (a nominal run and its ensemble), widened by its own
+    width and one printed digit."""
     if len(nums) != 3:
         return None
-    x, lo, hi = (float(v) for v in nums)
-    return x, lo, hi
+    v = [float(t) for t in nums]
+    w = max(v) - min(v) + max(_unit(t) for t in nums)
+    return min(v) - w, max(v) + w
+
+
+def _count_tol(k: int, n: int) -> float:
+    """How far another draw of a count `k` of `n` may land: three binomial standard deviations
+    at the published rate (by Laplace's rule of succession), plus one."""
+    p = (k + 1) / (n + 2)  # Laplace's rule: a published 0 or n is not a certainty
+    return 3.0 * math.sqrt(n * p * (1.0 - p)) + 1.0
 
 
 def _chaotic(old: str, new: str) -> str | None:
-    if _words(old) != _words(new):
+    """Words equal (a verdict after `k/n:` is the count's, compared with it); counts `k/n` or
+    `k of n` within `_count_tol`; the widened ranges of `x [min, max]` cells overlap; other
+    numbers are one draw of the chaos and free."""
+    wo, wn = (_words(_VERDICT.sub(r"\1: verdict", s)) for s in (old, new))
+    if wo != wn:
         return f"words differ: {old!r} -> {new!r}"
-    if "[" not in old:
-        return None
-    so, sn = _spread(_NUM.findall(old)), _spread(_NUM.findall(new))
-    if so is None or sn is None:
-        return None
-    unit = max(_unit(t) for t in _NUM.findall(old) + _NUM.findall(new))
-    for a, b in ((so, sn), (sn, so)):
-        w = a[2] - a[1] + unit
-        if not all(a[1] - w <= v <= a[2] + w for v in b):
-            return f"{new!r} is outside the spread of {old!r} widened by its width"
+    co, cn = _COUNT.findall(old), _COUNT.findall(new)
+    for (ko, no), (kn, nn) in zip(co, cn):
+        if no != nn or abs(int(kn) - int(ko)) > _count_tol(int(ko), int(no)):
+            return f"{ko} of {no} -> {kn} of {nn} in {old!r}, outside the binomial spread"
+    if "[" in old:
+        ro, rn = _range(_NUM.findall(old)), _range(_NUM.findall(new))
+        if ro is not None and rn is not None and (rn[0] > ro[1] or ro[0] > rn[1]):
+            return f"{new!r} does not overlap {old!r} (each widened by its width)"
     return None
 
 

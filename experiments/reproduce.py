@@ -95,8 +95,25 @@ CONFIGS = os.path.join(ROOT, "configs")
 BENCH_RESULTS = os.path.join(ROOT, "benchmarks", "results.json")
 BENCH_SWEEP = os.path.join(ROOT, "benchmarks", "sweep_full.json")
 # How a fresh run is compared with each published block (`experiments/published.py`); a section
-# not named here is exact.
-POLICIES: dict[str, published.Policy] = {}
+# not named here is exact. Chaotic: the travel-only FBLs (`fbl_fast`, `fbl_tuned`, the `fbl` of the
+# sweep), NN predictive control and the continuous NN-FBL, which a 1e-14 change of the plant moves
+# by millimetres after the bump (the `tail` block); free: the poles at which a tuner on such a loop
+# stops, and its iteration count. The contracting loops (PID, `fbl_paper`, `fbl_2dof`, the
+# discrete NNFBLs, the open loop) are exact.
+_CHAOTIC_CONTROLLERS = ("fbl_fast", "fbl_tuned", "npc", "nnfbl_lie")
+POLICIES: dict[str, published.Policy] = {
+    "paper": published.Policy(chaotic=(*_CHAOTIC_CONTROLLERS, "re:^Nominal runs")),
+    "nncontrol": published.Policy(chaotic=(r"re:^\| `(npc|nnfbl_lie|fbl_tuned)`", r"re:^`npc`'s J")),
+    "tail": published.Policy(chaotic=("fbl_tuned", "fbl_fast", "re:^Chaos")),
+    "sweep": published.Policy(chaotic=("fbl", "npc")),
+    "tune": published.Policy(
+        chaotic=(r"re:^\| \w+ \| (after|selected) \|", "re:^Robust tuning"),
+        free=("poles (rad/s)", "validation members meeting"),
+    ),
+    "starts": published.Policy(chaotic=("re:.",), free=("poles (rad/s)", "validation runs meeting")),
+    "roadclass": published.Policy(chaotic=("fbl", "fbl_sky")),
+    "comfort": published.Policy(chaotic=(r"re:^\| [^|]+ \| (fbl_fast|fbl_tuned) \|", "re:^Active entries")),
+}
 
 
 def _g(v, digits: int = 3) -> str:

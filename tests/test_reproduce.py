@@ -98,7 +98,10 @@ def test_chaotic_parts_compare_verdicts_and_spreads():
     assert published.disagreements(TABLE, inside, POLICY) == []
     outside = TABLE.replace("0.1735 [0.1627, 0.1896]", "0.2601 [0.2500, 0.2700]")
     assert len(published.disagreements(TABLE, outside, POLICY)) == 1
-    assert len(published.disagreements(TABLE, TABLE.replace("8/8: met", "7/8: fragile"), POLICY)) == 1
+    # a count is another draw within its binomial spread, and the verdict is the count's
+    assert published.disagreements(TABLE, TABLE.replace("8/8: met", "7/8: fragile"), POLICY) == []
+    assert len(published.disagreements(TABLE, TABLE.replace("8/8: met", "2/8: fragile"), POLICY)) == 1
+    assert len(published.disagreements(TABLE, TABLE.replace("8/8: met", "8/8: yes"), POLICY)) == 1
     # a free line is not compared at all; the same line compared exactly fails
     poles = TABLE.replace("-62.7 ± 0.67j", "-65 (x2)")
     assert published.disagreements(TABLE, poles, POLICY) == []
