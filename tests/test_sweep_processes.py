@@ -1,7 +1,7 @@
-"""Multi-process sweeps for real (issue 16): two `avss sweep` processes on localhost, one CPU
-device each, joined by `jax.distributed` (gloo gathers), against the single-process table; then
-one process killed mid-sweep, the other's exit, and the resume; and process 0's refusal of its
-`--out` ending every process.
+"""Multi-process sweeps for real: two `avss sweep` processes on localhost, one CPU device each,
+joined by `jax.distributed` (gloo gathers, initialised in the same process before its backend
+starts), against the single-process table; then one process killed mid-sweep, the other's exit,
+and the resume; and process 0's refusal of its `--out` ending every process.
 
 Kept small for a 2-core CI machine: a PID-only sweep (the FBL's program takes ~3x longer to
 trace and compile, in each process), a 0.3 s horizon, 32 scenarios in 16 chunks of 2 (one row per
@@ -30,7 +30,7 @@ from avss_jax import cli
 from avss_jax.cli.sweep import HEARTBEAT_TIMEOUT_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ROW_RTOL = 1e-9  # the issue's bound for J (and every other float column) across process counts
+ROW_RTOL = 1e-9  # the bound on J (and every other float column) across process counts
 MAIN = "import sys; from avss_jax.cli import main; sys.exit(main())"
 N_CHUNKS = 16
 

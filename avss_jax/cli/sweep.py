@@ -35,13 +35,12 @@ path, an existing file, a path under a file, an unwritable location and a non-em
 `--coordinator HOST:PORT --num-processes N --process-id I`, or with none of them under a
 launcher JAX detects (SLURM `srun`, Open MPI `mpirun`), the processes join one JAX runtime:
 `jax.devices()` spans all of them and each chunk is split over every device (process `I`
-computes its own rows). `jax.distributed.initialize` must run before any JAX backend exists and
-`import avss_jax` starts one, so the command re-executes itself first (`os.execve`, same pid)
-into a small bootstrap that initialises, then runs the same command line. Process 0 alone reads
-and writes `DIR` (the others never touch it) and decides which chunks are still to do; the
-others print which shard they ran. On CPU the cross-process gathers use gloo
-(`jax_cpu_collectives_implementation = "gloo"`, set unless `JAX_CPU_COLLECTIVES_IMPLEMENTATION`
-names another).
+computes its own rows). `jax.distributed.initialize` must run before JAX's backend starts:
+`avss sweep` calls it first (`start_distributed`), before it reads the config (`import avss_jax`
+starts no backend). Process 0 alone reads and writes `DIR` (the others never touch it) and
+decides which chunks are still to do; the others print which shard they ran. On CPU the
+cross-process gathers use gloo (`jax_cpu_collectives_implementation = "gloo"`, set unless
+`JAX_CPU_COLLECTIVES_IMPLEMENTATION` names another).
 
 Timeouts passed to `jax.distributed.initialize`: `INIT_TIMEOUT_S` for every process to connect,
 `HEARTBEAT_TIMEOUT_S` after which a silent process is declared dead, `SHUTDOWN_TIMEOUT_S` for
@@ -58,12 +57,10 @@ same command resumes from the stored chunks.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import fcntl
 import glob
 import hashlib
-import io
 import json
 import os
 import shutil
@@ -338,7 +335,7 @@ def _cell(v) -> str:
 
 def write_csv(path: str, cols: dict, block: int = 4096) -> None:
     """The table as CSV, `block` rows at a time: converting every column to a Python list at once
-    held ~7 million Python numbers for a 100k-scenario sweep, the peak of its memory (issue 15)."""
+    held ~7 million Python numbers for a 100k-scenario sweep, the peak of its memory."""
     names = list(cols)
     n = len(cols[names[0]]) if names else 0
     with open(path, "w", newline="") as f:
@@ -441,56 +438,38 @@ def distributed_args(args) -> dict | None:
     return {"coordinator_address": coord, "num_processes": n, "process_id": pid}
 
 
-# Run in place of this process by `restart_distributed`: `jax.distributed.initialize` must come
-# before any JAX backend exists, and `import avss_jax` creates one (Module defaults are arrays).
-_BOOT = r"""
-import json, os, sys
-spec = json.loads(os.environ.pop("AVSS_SWEEP_PROCESSES"))
-import jax
-if spec["gloo"]:
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
-try:
-    jax.distributed.initialize(**spec["kw"])
-except (ValueError, TypeError) as e:
-    print("avss: error: jax.distributed.initialize: " + str(e).splitlines()[0], file=sys.stderr)
-    sys.exit(2)
-from avss_jax.cli import main
-sys.exit(main(sys.argv[1:]))
-"""
+def start_distributed(kw: dict) -> None:
+    """Join the other processes: `jax.distributed.initialize(**kw)` with the stated timeouts
+    (and gloo for CPU gathers). Must run before JAX's backend starts in this process, which
+    nothing before it does in the command (`import avss_jax` starts none; `run` calls this
+    before it reads the config, whose scenario is made of arrays). Raises `UserError` for a
+    backend already started (`cli.main([...])` called from Python after a JAX computation) or
+    arguments that `jax.distributed.initialize` refuses."""
+    import jax
 
+    from .. import _runtime
 
-def restart_distributed(args, kw: dict) -> None:
-    """Replace this process (`os.execve`, same pid) by one that first calls
-    `jax.distributed.initialize(**kw)` with the stated timeouts (and gloo for CPU gathers),
-    then runs the same command line. Only when this process was started with that command line:
-    a caller of `cli.main([...])` in Python gets a `UserError` instead."""
-    from . import make_parser
-
-    try:  # argparse reports a mismatch on stderr: not this command's message
-        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
-            same = make_parser().parse_args(sys.argv[1:]) == args
-    except SystemExit:
-        same = False
-    if not same:
+    if jax.distributed.is_initialized():
+        return
+    if _runtime.jax_running():
         raise UserError(
-            "several processes: run `avss sweep ...` as a command (jax.distributed must start "
-            "before JAX, and JAX is already running in this Python process)"
+            "several processes: jax.distributed must start before JAX's backend, and JAX already "
+            "runs in this Python process (run `avss sweep ...` as a command, or call cli.main before "
+            "any JAX computation)"
         )
-    spec = {
-        # jax 0.10.2 defaults to gloo already; older releases had none (CPU processes could not
-        # gather), so it is set explicitly. It affects only the CPU backend.
-        "gloo": not os.environ.get("JAX_CPU_COLLECTIVES_IMPLEMENTATION"),
-        "kw": dict(
-            kw,
+    # jax 0.10.2 defaults to gloo already; older releases had none (CPU processes could not
+    # gather), so it is set explicitly. It affects only the CPU backend.
+    if not os.environ.get("JAX_CPU_COLLECTIVES_IMPLEMENTATION"):
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(
+            **kw,
             initialization_timeout=INIT_TIMEOUT_S,
             heartbeat_timeout_seconds=HEARTBEAT_TIMEOUT_S,
             shutdown_timeout_seconds=SHUTDOWN_TIMEOUT_S,
-        ),
-    }
-    env = dict(os.environ, AVSS_SWEEP_PROCESSES=json.dumps(spec))
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.execve(sys.executable, [sys.executable, "-c", _BOOT, *sys.argv[1:]], env)
+        )
+    except (ValueError, TypeError) as e:
+        raise UserError("jax.distributed.initialize: " + str(e).splitlines()[0]) from None
 
 
 def _first_line(e: BaseException) -> str:
@@ -528,13 +507,12 @@ def run(args) -> int:
     if not args.out or not args.out.strip():
         raise UserError("--out: empty path (name an output folder)")
     dist = distributed_args(args)
+    if dist is not None:  # before the config: its scenario's arrays start JAX's backend
+        start_distributed(dist)
     cfg = read_config(args.config, args.set)
     if "sweep" not in cfg:
         raise UserError(f"{args.config}: no [sweep] section (see `avss_jax.sweep` for the format)")
     import jax
-
-    if dist is not None and not jax.distributed.is_initialized():
-        restart_distributed(args, dist)
 
     from ..config import ConfigError
 
