@@ -15,6 +15,12 @@ import subprocess
 import sys
 import time
 
+from avss_jax import _runtime
+
+# the process the `avss` command sets up: XLA's flags before the JAX backend starts, float64
+_runtime.configure_xla()
+_runtime.enable_x64()
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

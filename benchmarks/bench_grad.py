@@ -132,8 +132,6 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="1 s horizon instead of 5 s")
     ap.add_argument("--reverse", action="store_true", help="also time reverse mode (slow compile)")
     args = ap.parse_args(argv)
-    import avss_jax  # noqa: F401  (float64)
-
     out = run(args.quick, args.reverse)
     for r in out["rows"]:
         print("  ".join(str(c) for c in r))

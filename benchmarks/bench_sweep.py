@@ -35,6 +35,7 @@ CONFIG = os.path.join(ROOT, "configs", "sweep_random.toml")
 _CHILD = r"""
 import json, resource, statistics, sys, time
 import numpy as np
+import benchmarks  # the avss command's process set-up (float64, XLA flags)
 from avss_jax import cli, sweep as S
 sizes, t_final, repeats = json.loads(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
 out = {}

@@ -82,8 +82,6 @@ def main(argv=None) -> int:
         "keep the others; each merged workload records its own date and load",
     )
     args = ap.parse_args(argv)
-    import avss_jax  # noqa: F401  (turns on float64)
-
     results = {
         "command": "python -m benchmarks.run" + (" --quick" if args.quick else ""),
         "date": datetime.datetime.now().isoformat(timespec="seconds"),

@@ -1062,8 +1062,6 @@ def run(out: str, only=SECTIONS) -> dict[str, str]:
     """Run the sections (in the order of `SECTIONS`) and return `{name: markdown}`; writes
     `NAME.md` and `results.json` to `out`."""
     os.makedirs(out, exist_ok=True)
-    if any(n not in FILE_SECTIONS for n in only):
-        import avss_jax  # noqa: F401  (its process set-up, e.g. the CPU instruction set, before JAX starts)
     results: dict = {}
     blocks = {}
     for name in SECTIONS:

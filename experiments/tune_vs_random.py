@@ -111,8 +111,6 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
-    import avss_jax  # noqa: F401  (its process set-up: x64, the CPU instruction set)
-
     r = run(a.config, a.seeds, log=lambda m: print(m, file=sys.stderr, flush=True))
     if a.json:
         with open(a.json, "w") as f:
