@@ -119,7 +119,7 @@ def loop_metrics(
         k_fail = jnp.where(fail_now, k.astype(k_fail.dtype), k_fail)
         keep = alive & finite & u_ok
         x_next = jnp.where(keep, x_new, x)
-        cstate_next = jax.tree.map(lambda a, b: b if a is b else jnp.where(alive, a, b), cstate_new, cstate)
+        cstate_next = controller.freeze(alive, cstate_new, cstate)
         err = ((y - r) / settings.y_max) ** 2 + (u_applied / settings.u_max) ** 2
         new = {"J": acc["J"] + jnp.where(valid, err, 0.0), "count": acc["count"] + valid}
         if full:
@@ -238,7 +238,7 @@ def batch_metrics(
 
     def ctrl_step(ctrl, cstate, alive, t, y, x, w, r):
         u, new = ctrl.step(cstate, t, Measurement(y=y, x=x, w=w), r)
-        return u, jax.tree.map(lambda a, b: b if a is b else jnp.where(alive, a, b), new, cstate)
+        return u, ctrl.freeze(alive, new, cstate)
 
     vstep = jax.vmap(ctrl_step, in_axes=(ctrl_axes, 0, 0, None, 0, 1, 0, None))
     cstate0 = jax.vmap(lambda c, p: c.init(p, sim.Ts), in_axes=(ctrl_axes, plant_axes), axis_size=B)(

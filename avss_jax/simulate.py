@@ -293,10 +293,7 @@ def loop_body(plant, road, controller, reference, sim):
         # Freeze after the first failure; a non-finite state is never carried.
         keep = alive & finite & solver_ok & u_ok
         x_next = jnp.where(keep, x_new, x)
-        # Leaves the controller passes through unchanged (constant matrices, `Ts`) skip the
-        # freeze: a `where` on them would make them batched under `vmap`, turning e.g. the FBL
-        # prefilter's `Ad @ z` into a batched matmul inside the loop.
-        cstate_next = jax.tree.map(lambda a, b: b if a is b else jnp.where(alive, a, b), cstate_new, cstate)
+        cstate_next = controller.freeze(alive, cstate_new, cstate)  # constants are not frozen
         return (x_next, cstate_next, status_new, k_fail), (x, y, u_applied)
 
     return body

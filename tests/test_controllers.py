@@ -210,6 +210,26 @@ def test_guards_act_are_counted_and_unguarded_singularity_is_flagged():
     assert np.all(np.isfinite(np.asarray(sol.x)))  # frozen at the last finite state, no NaN
 
 
+def test_constant_state_is_returned_unchanged_and_not_frozen():
+    """The keys a controller names in `CONSTANT_STATE` come back from `step` unchanged, and
+    `freeze` carries them as they are (every other leaf: `new` while alive, else `old`)."""
+    from avss_jax.controllers.fbl_sky import SkyFBL
+
+    model = av.PlantParams().smoothed()
+    poles = to_arrays([-60.0, -60.0, -69.0, -69.0])
+    m = Measurement(y=jnp.asarray(0.01), x=jnp.asarray([0.0, 0.01, 0.1, -0.2, 1e5, 1e-4]), w=jnp.zeros(()))
+    for ctrl in (PID(), FBL(model, *poles), SkyFBL(model, *poles, two_dof=True)):
+        old = ctrl.init(model, 1e-3)
+        _, new = ctrl.step(old, 0.0, m, jnp.asarray(0.02))
+        assert ctrl.CONSTANT_STATE and set(ctrl.CONSTANT_STATE) <= set(old)
+        for k in ctrl.CONSTANT_STATE:
+            np.testing.assert_array_equal(np.asarray(new[k]), np.asarray(old[k]))
+        dead, alive = ctrl.freeze(False, new, old), ctrl.freeze(True, new, old)
+        for k in old:
+            assert (dead[k] is old[k]) if k in ctrl.CONSTANT_STATE else np.array_equal(dead[k], old[k])
+            np.testing.assert_array_equal(np.asarray(alive[k]), np.asarray(new[k]))
+
+
 @pytest.mark.parametrize("pole,Ts", [(10.0, 1e-3), (60.0, 1e-4), (60.0, 1e-3), (300.0, 1e-3), (2000.0, 1e-3)])
 def test_prefilter_closed_form_matches_scipy_expm(pole, Ts):
     """The closed-form ZOH discretisation equals SciPy's expm of the augmented matrix, with the

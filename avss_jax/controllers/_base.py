@@ -5,9 +5,10 @@ from __future__ import annotations
 import abc
 import dataclasses
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
@@ -35,7 +36,13 @@ class AbstractController(eqx.Module):
     `step(state, t, measurement, reference) -> (u, state)`; `u` is held over `[t_k, t_k + Ts)`.
     The state is any PyTree of arrays (counters of guard activity live there too); it must keep
     its structure and shapes so that the loop runs under `lax.scan`, `vmap` and `grad`.
+
+    A dict state may hold constants that `step` returns unchanged (the prefilter's matrices,
+    `Ts`): `CONSTANT_STATE` names those keys, and `freeze` carries them as they are.
     """
+
+    # keys of a dict state that `step` never changes (see `freeze`)
+    CONSTANT_STATE: ClassVar[tuple[str, ...]] = ()
 
     @abc.abstractmethod
     def init(self, plant: PlantParams, Ts: float) -> PyTree[Array]:
@@ -56,10 +63,24 @@ class AbstractController(eqx.Module):
         """Counts of guard and saturation activity in a final state (name -> count; `{}` for a
         controller without guards)."""
 
+    def freeze(self, alive: ArrayLike, new: PyTree[Array], old: PyTree[Array]) -> PyTree[Array]:
+        """The state the simulator carries to the next sample: `new` where `alive`, else `old`
+        (the loop freezes after the first failure). The `CONSTANT_STATE` keys are carried as
+        `old` without a `where`: under `vmap` a `where` on them would make them batched (`alive`
+        is), turning e.g. the FBL prefilter's `Ad @ z` into a batched matmul inside the loop."""
+        keep = self.CONSTANT_STATE
+        if not (keep and isinstance(new, dict)):
+            return _where(alive, new, old)
+        return {k: old[k] if k in keep else _where(alive, v, old[k]) for k, v in new.items()}
+
     def acting_on(self, plant: PlantParams) -> PlantParams:
         """The plant this controller runs: `plant` itself, unless the controller changes the
         hardware (`Passive` opens the actuator's bypass). The simulator applies it."""
         return plant
+
+
+def _where(alive, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(alive, a, b), new, old)
 
 
 class OpenLoop(AbstractController):

@@ -159,13 +159,15 @@ def linearising_input(L, Lf4h, g, rd, coeffs, g0, g_floor, u_max, saturate: bool
     return u, floored, sat
 
 
-class FBL(AbstractController):
-    """Exact input-output feedback linearisation, eq (38) with the tracking law (41).
+class AbstractFBL(AbstractController):
+    """The exact FBL law, eq (38) with the tracking law (41), of an output `h` of relative degree
+    4: the one law of every FBL kind (`FBL`, `fbl_sky.SkyFBL`,
+    `nnfbl_continuous.NNFBLContinuous`), which differ only in the output, i.e. in `lie`.
 
     `u = (nu - Lf^4 h) / (Lg Lf^3 h)`, `nu = r'''' - a3 e''' - a2 e'' - a1 e' - a0 e`, where
     `e^(i) = Lf^i h - r^(i)` (eq (40)), `s^4 + a3 s^3 + a2 s^2 + a1 s + a0 = prod (s - p_i)` over
-    the configured `poles` (eqs (37), (42)), and `r^(i)` come from the reference `prefilter`.
-    The Lie derivatives are those of the (smoothed) design `model`, in closed form (`lie_terms`).
+    the configured `poles` (eqs (37), (42)), and `r^(i)` come from the reference `prefilter`
+    (`output_reference` may change them).
 
     Guards: `Lg Lf^3 h` goes to 0 as `|x5| -> Ps`, the actuator's force limit, where the exact
     inverse demands more force than the actuator has and diverges at the eq (5) bump.
@@ -180,6 +182,9 @@ class FBL(AbstractController):
     `soft`: smooth guards for gradient-based tuning (a hard clip has zero gradient where it acts):
     `u = u_max tanh(u_raw / u_max)` and `|g| -> sqrt(g^2 + floor^2)`. Counts still use the hard
     thresholds. Every tuned result is re-checked with `soft = False`.
+
+    A subclass implements `lie`, and declares `feedforward_w` and `soft` as fields where they
+    apply.
     """
 
     model: PlantParams
@@ -189,12 +194,30 @@ class FBL(AbstractController):
     g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
     u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
     saturate: bool = eqx.field(static=True, default=True)
-    feedforward_w: bool = eqx.field(static=True, default=False)
-    soft: bool = eqx.field(static=True, default=False)
+    # off unless a subclass makes them fields (`FBL`, `SkyFBL`)
+    feedforward_w: ClassVar[bool] = False
+    soft: ClassVar[bool] = False
+
+    # the prefilter's matrices and `g0` pass through `step` unchanged
+    CONSTANT_STATE: ClassVar[tuple[str, ...]] = ("Ad", "Bd", "A", "B", "g0")
 
     def __check_init__(self):
         check_nonnegative(self, ("g_floor",))
         check_positive(self, ("u_max",))
+
+    @abc.abstractmethod
+    def lie(self, x: Float[Array, " 6"], w) -> tuple[Float[Array, " 4"], Float[Array, ""], Float[Array, ""]]:
+        """The output at the state `x`: `([h, Lf h, Lf^2 h, Lf^3 h], Lf^4 h, Lg Lf^3 h)`, with the
+        road height `w` fed forward (0 unless `feedforward_w`)."""
+
+    def extra_state(self, Ts) -> dict:
+        """The output's own state, beyond the law's (none)."""
+        return {}
+
+    def output_reference(self, state, rd, x) -> tuple[Float[Array, " 5"], dict]:
+        """The reference for `h` and its 4 derivatives, from the prefilter's `rd` (`rd` itself),
+        and the next values of the `extra_state` keys (none)."""
+        return rd, {}
 
     @property
     def coeffs(self) -> Float[Array, " 4"]:
@@ -203,7 +226,7 @@ class FBL(AbstractController):
 
     def init(self, plant, Ts):
         A, B, Ad, Bd = self.prefilter.matrices(Ts)
-        _, g0 = lie_derivatives(jnp.zeros(6), self.model)
+        g0 = self.lie(jnp.zeros(6), 0.0)[2]
         z = jnp.zeros(())
         return {
             "z": jnp.zeros(4),
@@ -214,21 +237,36 @@ class FBL(AbstractController):
             "g0": g0,
             "n_floor": z,
             "n_sat": z,
+            **self.extra_state(Ts),
         }
 
     def step(self, state, t, measurement, reference):
         rd = self.prefilter.derivatives(state["z"], reference, state["A"], state["B"])
         z_next = state["Ad"] @ state["z"] + state["Bd"] * reference
         w = measurement.w if self.feedforward_w else 0.0
-        L, g = lie_derivatives(measurement.x, self.model, w)
+        L, Lf4h, g = self.lie(measurement.x, w)
+        rd, extra = self.output_reference(state, rd, measurement.x)
         u, floored, sat = linearising_input(
-            L[:4], L[4], g, rd, self.coeffs, state["g0"], self.g_floor, self.u_max, self.saturate, self.soft
+            L, Lf4h, g, rd, self.coeffs, state["g0"], self.g_floor, self.u_max, self.saturate, self.soft
         )
-        new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
+        new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat, **extra)
         return u, new
 
     def counters(self, state):
         return {"n_g_floor": state["n_floor"], "n_saturated": state["n_sat"]}
+
+
+class FBL(AbstractFBL):
+    """Exact input-output feedback linearisation of the travel `h = y` (config kind `fbl`): the
+    law of `AbstractFBL` with the Lie derivatives of the (smoothed) design `model`, in closed
+    form (`lie_terms`)."""
+
+    feedforward_w: bool = eqx.field(static=True, default=False)
+    soft: bool = eqx.field(static=True, default=False)
+
+    def lie(self, x, w):
+        L, g = lie_derivatives(x, self.model, w)
+        return L[:4], L[4], g
 
 
 class AbstractFBLConfig(AbstractControllerConfig):

@@ -40,15 +40,16 @@ road-induced bounce, saturated or not, is damped by `sky`.
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..params import PlantParams, _f, check_nonnegative, check_positive
 from ..plant import travel
-from ..reference import Prefilter, char_poly
-from ._base import AbstractController, BuildContext
-from .fbl import AbstractFBLConfig, lie_terms, linearising_input
+from ._base import BuildContext
+from .fbl import AbstractFBL, AbstractFBLConfig, lie_terms
 
 
 def sky_output(x: Float[Array, " 6"], model: PlantParams, sky) -> Float[Array, ""]:
@@ -75,44 +76,45 @@ def sky_lie_derivatives(x, model: PlantParams, sky, w=0.0):
     return t["L"] - k * jnp.stack(p), t["LgLf3h"]
 
 
-class SkyFBL(AbstractController):
+class SkyFBL(AbstractFBL):
     """Exact FBL of `h = y - sky v_cm` (config kind `fbl_sky`), or with `two_dof` of `h = y - sky
-    (v_cm - v*)` tracking `r_f + sky_ref v*` (config kind `fbl_2dof`; module docstring). Fields,
-    guards (`Lg Lf^3 h` vanishes near the supply pressure) and `soft` as `FBL` (eqs (38), (41)),
-    plus `sky` (s, >= 0; 0 is `FBL`) and, for `two_dof`, `sky_ref` (s, >= 0) and `aw_rate` (m/s,
-    > 0)."""
+    (v_cm - v*)` tracking `r_f + sky_ref v*` (config kind `fbl_2dof`; module docstring): the law
+    of `AbstractFBL` (eqs (38), (41); guards, `soft` and feed-forward as `FBL`) with the Lie
+    derivatives of `sky_lie_derivatives`, plus `sky` (s, >= 0; 0 is `FBL`) and, for `two_dof`,
+    `sky_ref` (s, >= 0) and `aw_rate` (m/s, > 0)."""
 
-    model: PlantParams
-    poles_re: Float[Array, " 4"]
-    poles_im: Float[Array, " 4"]
-    prefilter: Prefilter = eqx.field(default_factory=Prefilter)  # built per instance: no array at import
-    g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
-    u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
     sky: Float[Array, ""] = eqx.field(converter=_f, default=0.0285)
     sky_ref: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
     aw_rate: Float[Array, ""] = eqx.field(converter=_f, default=0.05)
-    saturate: bool = eqx.field(static=True, default=True)
     feedforward_w: bool = eqx.field(static=True, default=False)
     soft: bool = eqx.field(static=True, default=False)
     two_dof: bool = eqx.field(static=True, default=False)
 
-    def __check_init__(self):
-        check_nonnegative(self, ("g_floor", "sky", "sky_ref"))
-        check_positive(self, ("u_max", "aw_rate"))
+    # the bounce model's one-sample rotation `R` is constant too
+    CONSTANT_STATE: ClassVar[tuple[str, ...]] = (*AbstractFBL.CONSTANT_STATE, "R")
 
-    def init(self, plant, Ts):
-        A, B, Ad, Bd = self.prefilter.matrices(Ts)
-        _, g0 = sky_lie_derivatives(jnp.zeros(6), self.model, self.sky)
-        z = jnp.zeros(())
-        state = {"z": jnp.zeros(4), "Ad": Ad, "Bd": Bd, "A": A, "B": B, "g0": g0, "n_floor": z, "n_sat": z}
-        if self.two_dof:
-            # the bounce model's `[z* + q y_in, v*]` over one sample with `y_in` held: a rotation
-            m = self.model
-            om = jnp.sqrt(m.kt / (m.ms + m.mu))
-            c, s = jnp.cos(om * Ts), jnp.sin(om * Ts)
-            state["R"] = jnp.stack([jnp.stack([c, s / om]), jnp.stack([-om * s, c])])
-            state["bounce"] = jnp.zeros(2)
-        return state
+    def __check_init__(self):
+        check_nonnegative(self, ("sky", "sky_ref"))
+        check_positive(self, ("aw_rate",))
+
+    def lie(self, x, w):
+        L, g = sky_lie_derivatives(x, self.model, self.sky, w)
+        return L[:4], L[4], g
+
+    def extra_state(self, Ts):
+        if not self.two_dof:
+            return {}
+        # the bounce model's `[z* + q y_in, v*]` over one sample with `y_in` held: a rotation
+        m = self.model
+        om = jnp.sqrt(m.kt / (m.ms + m.mu))
+        c, s = jnp.cos(om * Ts), jnp.sin(om * Ts)
+        return {"R": jnp.stack([jnp.stack([c, s / om]), jnp.stack([-om * s, c])]), "bounce": jnp.zeros(2)}
+
+    def output_reference(self, state, rd, x):
+        if not self.two_dof:
+            return rd, {}
+        r_h, bounce = self.two_dof_reference(state, rd, x)
+        return r_h, {"bounce": bounce}
 
     def two_dof_reference(self, state, rd, x):
         """The two-degree-of-freedom law's reference for `h` and its 4 derivatives, from the
@@ -135,24 +137,6 @@ class SkyFBL(AbstractController):
         r_h = rd + (cr - c) * jnp.stack([vs, a1, a2, a3, a4])
         e = state["R"] @ jnp.stack([zs + q * y_in, vs])
         return r_h, jnp.stack([e[0] - q * y_in, e[1]])
-
-    def step(self, state, t, measurement, reference):
-        rd = self.prefilter.derivatives(state["z"], reference, state["A"], state["B"])
-        z_next = state["Ad"] @ state["z"] + state["Bd"] * reference
-        w = measurement.w if self.feedforward_w else 0.0
-        L, g = sky_lie_derivatives(measurement.x, self.model, self.sky, w)
-        new = dict(state, z=z_next)
-        if self.two_dof:
-            rd, new["bounce"] = self.two_dof_reference(state, rd, measurement.x)
-        a = char_poly(self.poles_re + 1j * self.poles_im)
-        u, floored, sat = linearising_input(
-            L[:4], L[4], g, rd, a, state["g0"], self.g_floor, self.u_max, self.saturate, self.soft
-        )
-        new.update(n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
-        return u, new
-
-    def counters(self, state):
-        return {"n_g_floor": state["n_floor"], "n_saturated": state["n_sat"]}
 
 
 class SkyFBLConfig(AbstractFBLConfig):

@@ -18,67 +18,30 @@ from __future__ import annotations
 from typing import ClassVar
 
 import equinox as eqx
-import jax.numpy as jnp
-from jaxtyping import Array, Float
 
 from .. import poles as _poles
 from ..nn_lie import LieNetworks
-from ..params import ParameterError, PlantParams, _f, check_nonnegative, check_positive
-from ..reference import Prefilter, char_poly
+from ..params import ParameterError
+from ..reference import Prefilter
 from ..schema import ConfigPath, Poles
-from ._base import AbstractController, AbstractControllerConfig, BuildContext
-from .fbl import lie_derivatives, linearising_input
+from ._base import AbstractControllerConfig, BuildContext
+from .fbl import AbstractFBL, lie_derivatives
 from .nnfbl import required_file
 
 PREFILTER_POLE = 80.0  # rad/s, the default reference prefilter of `NNFBLContinuous`
 
 
-class NNFBLContinuous(AbstractController):
-    """FBL with network Lie derivatives (module docstring). Fields as `FBL`, plus `nets`."""
+class NNFBLContinuous(AbstractFBL):
+    """FBL with network Lie derivatives (module docstring): the law of `fbl.AbstractFBL` with
+    `Lf^4 h` and `Lg Lf^3 h` from `nets`. Fields as `FBL`, less `feedforward_w` and `soft`, plus
+    `nets` (keyword only)."""
 
-    nets: LieNetworks
-    model: PlantParams
-    poles_re: Float[Array, " 4"]
-    poles_im: Float[Array, " 4"]
     prefilter: Prefilter = eqx.field(default_factory=lambda: Prefilter(PREFILTER_POLE))  # no array at import
-    g_floor: Float[Array, ""] = eqx.field(converter=_f, default=0.3)
-    u_max: Float[Array, ""] = eqx.field(converter=_f, default=1e-3)
-    saturate: bool = eqx.field(static=True, default=True)
+    nets: LieNetworks = eqx.field(kw_only=True)
 
-    def __check_init__(self):
-        check_nonnegative(self, ("g_floor",))
-        check_positive(self, ("u_max",))
-
-    def init(self, plant, Ts):
-        A, B, Ad, Bd = self.prefilter.matrices(Ts)
-        z = jnp.zeros(())
-        return {
-            "z": jnp.zeros(4),
-            "Ad": Ad,
-            "Bd": Bd,
-            "A": A,
-            "B": B,
-            "g0": self.nets.lglf3h(jnp.zeros(6)),
-            "n_floor": z,
-            "n_sat": z,
-        }
-
-    def step(self, state, t, measurement, reference):
-        rd = self.prefilter.derivatives(state["z"], reference, state["A"], state["B"])
-        z_next = state["Ad"] @ state["z"] + state["Bd"] * reference
-        x = measurement.x
+    def lie(self, x, w):
         L, _ = lie_derivatives(x, self.model)  # the measured y, y', y'', y''' (L[4] unused)
-        F = self.nets.lf4h(x)
-        g = self.nets.lglf3h(x)
-        a = char_poly(self.poles_re + 1j * self.poles_im)
-        u, floored, sat = linearising_input(
-            L[:4], F, g, rd, a, state["g0"], self.g_floor, self.u_max, self.saturate
-        )
-        new = dict(state, z=z_next, n_floor=state["n_floor"] + floored, n_sat=state["n_sat"] + sat)
-        return u, new
-
-    def counters(self, state):
-        return {"n_g_floor": state["n_floor"], "n_saturated": state["n_sat"]}
+        return L[:4], self.nets.lf4h(x), self.nets.lglf3h(x)
 
 
 class NNFBLContinuousConfig(AbstractControllerConfig):

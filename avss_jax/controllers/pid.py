@@ -38,6 +38,8 @@ class PID(AbstractController):
 
     # `u_max` defaults to `plant.u_max` in a config (`avss_jax.config`)
     CONTEXT_KEYS: ClassVar[tuple[str, ...]] = ("u_max",)
+    # the sample time rides in the state (`step` gets no `Ts`) and passes through unchanged
+    CONSTANT_STATE: ClassVar[tuple[str, ...]] = ("Ts",)
 
     def __check_init__(self):
         check_positive(self, ("Ti", "alpha", "u_max"))
