@@ -1,10 +1,10 @@
-"""`avss run`'s figures drawn in worker processes (issue 15, "commands that answer in seconds").
+"""`avss run`'s figures drawn in worker processes, so that a command answers in seconds.
 
 Matplotlib takes ~0.6 s to import and ~0.06 s per axes to draw: the paper config's twelve figures
 were 1.4 s of a 5 s warm `avss run configs/paper.toml --ensemble 0` on the 2-core machine of
-`benchmarks/results.json`. `FigureWorkers(n)` starts `n` Python processes; each loads
-`cli/plotting.py` alone (by its path: importing `avss_jax.cli.plotting` would run
-`avss_jax/__init__.py` and import JAX) and imports matplotlib while the command computes. The
+`benchmarks/results.json`. `FigureWorkers(n)` starts `n` Python processes; each imports
+`avss_jax.cli.plotting` (matplotlib and NumPy, not JAX: `avss_jax` and `avss_jax.cli` import the
+standard library only) while the command computes. The
 command `submit`s each controller's figure as soon as that controller has run, so the drawing
 overlaps the next controllers' work, then the figures of all of them, and `finish` waits. A job
 goes to the worker with the least work queued (counted in axes). The pixels are those of the
@@ -30,17 +30,12 @@ import tempfile
 import threading
 
 MIN_AXES = 12
-PLOTTING = os.path.join(os.path.dirname(os.path.abspath(__file__)), "plotting.py")
-_BOOT = (
-    "import importlib.util, sys; "
-    "s = importlib.util.spec_from_file_location('avss_plotting', sys.argv[1]); "
-    "m = importlib.util.module_from_spec(s); s.loader.exec_module(m); m.serve()"
-)
+_BOOT = "from avss_jax.cli.plotting import serve; serve()"
 
 
 def controller_figure_job(fig_dir, t, y_ref, name, y) -> tuple[str, tuple, float]:
-    """`travel_NAME.png`, one controller's travel (Figs 6, 7), as a `(function, arguments,
-    axes)` job of `cli.plotting`."""
+    """`travel_NAME.png`, one controller's travel (Figs 6, 7), as a `(figure, arguments, axes)`
+    job of `cli.plotting` (`figure` names one of `cli.plotting.FIGURES`)."""
     path = os.path.join(fig_dir, f"travel_{name}.png")
     return ("travel_figure", (t, y_ref, {name: y}, path, f"Suspension travel: {name}"), 1.0)
 
@@ -80,7 +75,7 @@ class FigureWorkers:
                 # stderr to a file, not a pipe: a worker that writes much to it cannot block
                 err = tempfile.TemporaryFile()
                 p = subprocess.Popen(
-                    [sys.executable, "-c", _BOOT, PLOTTING],
+                    [sys.executable, "-c", _BOOT],
                     stdin=subprocess.PIPE,
                     stdout=subprocess.DEVNULL,
                     stderr=err,
@@ -110,7 +105,7 @@ class FigureWorkers:
     def finish(self) -> None:
         """Wait for every submitted figure; raises `RuntimeError` if a worker failed."""
         if not self.procs:
-            from .plotting import draw
+            from .plotting import draw  # matplotlib, imported only to draw
 
             draw(self._local)
             return

@@ -35,7 +35,7 @@ def note_hidden(ax, n_hidden: int) -> None:
         )
 
 
-# Fixed margins in inches around the axes of the run figures (issue 15): `fig.tight_layout()`
+# Fixed margins in inches around the axes of the run figures (faster to draw): `fig.tight_layout()`
 # measured the text on every figure and made `savefig` draw twice, ~45 % of a figure's cost.
 # These are tight_layout's own margins on the paper and open-loop figures (left at most 0.88 in,
 # for tick labels such as "-0.75" and the two-line labels of `control_figure`; right 0.15,
@@ -128,10 +128,16 @@ def chaos_figure(t, dys: dict, rel, path):
     _save(fig, path)
 
 
+# The figures a `(figure, arguments, axes)` job of `cli.figure_workers` may name. The jobs name
+# them as strings: the command builds and pickles them without importing matplotlib.
+FIGURES = {f.__name__: f for f in (road_figure, travel_figure, control_figure, chaos_figure)}
+
+
 def draw(jobs) -> None:
-    """Draw `(function, arguments, axes)` jobs (`cli.figure_workers`) in this process."""
+    """Draw `(figure, arguments, axes)` jobs (`cli.figure_workers`) in this process; `figure`
+    is a key of `FIGURES`."""
     for name, args, _ in jobs:
-        globals()[name](*args)
+        FIGURES[name](*args)
 
 
 def write_run_figures(fig_dir, t, w, y_ref, ys, us, u_max, dys=None, rel=None):
