@@ -761,14 +761,9 @@ def api_page() -> str:
             for path in paths:
                 lines += [f"::: {path}", ""]
     if modules:
-        lines += ["## Modules", "", "The modules in `__all__`, with the names they export.", ""]
+        lines += ["## Modules", "", "The modules in `__all__`: what each holds.", ""]
         for path in modules:
             lines += [f"::: {path}", "    options:", "      members: false", ""]
-            members = [
-                m for m in getattr(importlib.import_module(path), "__all__", []) if not m.startswith("_")
-            ]
-            if members:
-                lines += ["Exports: " + ", ".join(f"`{m}`" for m in members) + ".", ""]
     return "\n".join(lines)
 
 
