@@ -47,6 +47,7 @@ __all__ = [
     "NNIOLStructure",
     "Scaling",
     "NNIOLModel",
+    "regressors",
     "make_regressors",
     "nniol_residuals",
     "nniol_filter_spec",
@@ -93,6 +94,16 @@ class NNIOLStructure(eqx.Module):
     def n_phi_g(self) -> int:
         """Length of `phi_g`: `n_ag + n_bg - 1`."""
         return self.n_ag + self.n_bg - 1
+
+    @property
+    def n_y_past(self) -> int:
+        """Past outputs either regressor reads: `max(n_af, n_ag)`."""
+        return max(self.n_af, self.n_ag)
+
+    @property
+    def n_u_past(self) -> int:
+        """Past inputs (before `u(k-d)`) either regressor reads: `max(n_bf, n_bg) - 1`."""
+        return max(self.n_bf, self.n_bg) - 1
 
     @property
     def max_lag(self) -> int:
@@ -240,6 +251,15 @@ class NNIOLModel(eqx.Module):
         mean, std = self.scaling._phi_scales(n_y, phi.shape[-1] - n_y)
         return (phi - mean) / std
 
+    def _scaled_value(self, net: eqx.nn.MLP, phi: ArrayLike, n_y: int) -> Array:
+        """`net` (`f` or `g`, whose regressor starts with `n_y` outputs) at the physical `phi`,
+        in scaled units, over any leading batch dimensions."""
+
+        def one(p):
+            return net(self._scale_phi(p, n_y))
+
+        return jnp.vectorize(one, signature="(n)->()")(jnp.asarray(phi))
+
     def f_value(self, phi_f: Float[ArrayLike, "*batch n_phi_f"]) -> Float[Array, " *batch"]:
         """`f~(phi_f)` of eqs (43) and (46), in physical output units.
 
@@ -252,13 +272,7 @@ class NNIOLModel(eqx.Module):
 
         `f~` such that `y(k) = f~ + g~ u(k-d)`.
         """
-        phi_f = jnp.asarray(phi_f)
-        n_y = self.structure.n_af
-
-        def one(phi):
-            return self.f(self._scale_phi(phi, n_y))
-
-        value = jnp.vectorize(one, signature="(n)->()")(phi_f)
+        value = self._scaled_value(self.f, phi_f, self.structure.n_af)
         return self.scaling.y_mean + self.scaling.y_std * value
 
     def g_value(self, phi_g: Float[ArrayLike, "*batch n_phi_g"]) -> Float[Array, " *batch"]:
@@ -273,13 +287,7 @@ class NNIOLModel(eqx.Module):
 
         `g~` such that `y(k) = f~ + g~ u(k-d)`; eq (48) then gives `b(x) = 1/g~`.
         """
-        phi_g = jnp.asarray(phi_g)
-        n_y = self.structure.n_ag
-
-        def one(phi):
-            return self.g(self._scale_phi(phi, n_y))
-
-        value = jnp.vectorize(one, signature="(n)->()")(phi_g)
+        value = self._scaled_value(self.g, phi_g, self.structure.n_ag)
         return (self.scaling.y_std / self.scaling.u_std) * value
 
     def predict_from_regressors(
@@ -345,18 +353,40 @@ class NNIOLModel(eqx.Module):
 
         def step(y_past, k):
             # y_past[i] = y(k-1-i), i = 0..lag-1
-            def past_u(n_b):
-                idx = k - d - 1 - jnp.arange(n_b - 1)
-                return u[idx]
-
-            phi_f = jnp.concatenate([y_past[: s.n_af], past_u(s.n_bf)])
-            phi_g = jnp.concatenate([y_past[: s.n_ag], past_u(s.n_bg)])
+            phi_f, phi_g = regressors(s, y_past, u[k - d - 1 - jnp.arange(s.n_u_past)])
             y_k = self.f_value(phi_f) + self.g_value(phi_g) * u[k - d]
             y_past = jnp.concatenate([y_k[None], y_past[:-1]])
             return y_past, y_k
 
         _, y_sim = jax.lax.scan(step, y0[::-1], jnp.arange(lag, u.shape[0]))
         return jnp.concatenate([y0, y_sim])
+
+
+def regressors(structure: NNIOLStructure, y_past, u_past) -> tuple[Array, Array]:
+    """`(phi_f(k), phi_g(k))` of eq (43) in the NNSYSID layout (module docstring): the one place
+    that layout is written, for training (`make_regressors`), simulation and the controllers.
+
+    **Arguments:**
+
+    - `structure`: the `NNIOLStructure`.
+    - `y_past`: `y(k-1), y(k-2), ...`, at least `n_y_past` of them.
+    - `u_past`: `u(k-d-1), u(k-d-2), ...`, at least `n_u_past` of them.
+
+    Each is a list of scalars (stacked), or an array with the lags along its last axis (any
+    leading batch dimensions; concatenated).
+
+    **Returns:** `phi_f = [y(k-1..k-n_af), u(k-d-1..k-d-n_bf+1)]` and `phi_g` likewise with `n_ag`,
+    `n_bg`.
+    """
+
+    def phi(n_a, n_b):
+        # Two forms, not one: the same values, but inside a controller's traced loop XLA fuses a
+        # stack of scalars and a concatenation of slices differently (to the last bit).
+        if isinstance(y_past, list):
+            return jnp.stack(y_past[:n_a] + u_past[: n_b - 1])
+        return jnp.concatenate([y_past[..., :n_a], u_past[..., : n_b - 1]], axis=-1)
+
+    return phi(structure.n_af, structure.n_bf), phi(structure.n_ag, structure.n_bg)
 
 
 @eqx.filter_jit
@@ -392,10 +422,9 @@ def make_regressors(
         # column j holds x(k - first - j), j = 0..count-1
         return x[k[:, None] - first - jnp.arange(count)[None, :]]
 
-    def phi(n_a, n_b):
-        return jnp.concatenate([lagged(y, 1, n_a), lagged(u, d + 1, n_b - 1)], axis=1)
-
-    return phi(structure.n_af, structure.n_bf), phi(structure.n_ag, structure.n_bg), u[k - d], y[k]
+    s = structure
+    phi_f, phi_g = regressors(s, lagged(y, 1, s.n_y_past), lagged(u, d + 1, s.n_u_past))
+    return phi_f, phi_g, u[k - d], y[k]
 
 
 def nniol_residuals(

@@ -32,7 +32,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .. import poles as _poles
-from ..nniol import NNIOLModel
+from ..nniol import NNIOLModel, regressors
 from ..params import ParameterError, _f, check_nonnegative, check_positive
 from ..poles import char_poly
 from ..schema import ConfigPath, Poles
@@ -97,18 +97,14 @@ class NNFBL(AbstractController):
         def u_at(o):  # o <= -1
             return u_hist[-o - 1]
 
-        def regressors(i):  # phi_f(j+i), phi_g(j+i)
-            def phi(n_a, n_b):
-                yp = [ys[i - 1 - m] for m in range(n_a)]
-                up = [u_at(i - d - 1 - m) for m in range(n_b - 1)]
-                return jnp.stack(yp + up)
-
-            return phi(s.n_af, s.n_bf), phi(s.n_ag, s.n_bg)
+        def phi(i):  # phi_f(j+i), phi_g(j+i)
+            yp = [ys[i - 1 - m] for m in range(s.n_y_past)]
+            return regressors(s, yp, [u_at(i - d - 1 - m) for m in range(s.n_u_past)])
 
         for i in range(1, d):
-            pf, pg = regressors(i)
+            pf, pg = phi(i)
             ys[i] = self.model.f_value(pf) + self.model.g_value(pg) * u_at(i - d)
-        pf, pg = regressors(d)
+        pf, pg = phi(d)
         f = self.model.f_value(pf)
         g = self.model.g_value(pg)
         n = self.am.shape[0]

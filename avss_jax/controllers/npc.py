@@ -40,7 +40,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..lm import marq_lambda_update
-from ..nniol import NNIOLModel
+from ..nniol import NNIOLModel, regressors
 from ..params import ParameterError, _f, check_nonnegative
 from ..schema import ConfigPath
 from ._base import AbstractController, AbstractControllerConfig, BuildContext
@@ -82,12 +82,8 @@ def predict(
 
     out = []
     for k in range(1, d + n):
-        pf = jnp.stack(
-            [ys[k - 1 - m] for m in range(s.n_af)] + [u_at(k - d - 1 - m) for m in range(s.n_bf - 1)]
-        )
-        pg = jnp.stack(
-            [ys[k - 1 - m] for m in range(s.n_ag)] + [u_at(k - d - 1 - m) for m in range(s.n_bg - 1)]
-        )
+        yp = [ys[k - 1 - m] for m in range(s.n_y_past)]
+        pf, pg = regressors(s, yp, [u_at(k - d - 1 - m) for m in range(s.n_u_past)])
         ys[k] = model.f_value(pf) + model.g_value(pg) * u_at(k - d)
         if k >= d:
             out.append(ys[k])
@@ -101,8 +97,7 @@ def one_step(
     (here `u_hist[0] = u(j)`), eq (43)."""
     s = model.structure
     d = s.delay
-    pf = jnp.concatenate([y_hist[: s.n_af], u_hist[d : d + s.n_bf - 1]])
-    pg = jnp.concatenate([y_hist[: s.n_ag], u_hist[d : d + s.n_bg - 1]])
+    pf, pg = regressors(s, y_hist, u_hist[d:])
     return model.f_value(pf) + model.g_value(pg) * u_hist[d - 1]
 
 
