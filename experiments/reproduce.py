@@ -111,6 +111,9 @@ POLICIES: dict[str, published.Policy] = {
         free=("poles (rad/s)", "validation members meeting"),
     ),
     "starts": published.Policy(chaotic=("re:.",), free=("poles (rad/s)", "validation runs meeting")),
+    # the tuner's selection and the random searches' feasibility sit within rounding of the
+    # overshoot limit, so which iterate is selected, and which seeds find a feasible one, is a draw
+    "tunerandom": published.Policy(chaotic=("re:.",), free=("result: validated mean J",)),
     "roadclass": published.Policy(chaotic=("fbl", "fbl_sky")),
     "comfort": published.Policy(chaotic=(r"re:^\| [^|]+ \| (fbl_fast|fbl_tuned) \|", "re:^Active entries")),
 }
