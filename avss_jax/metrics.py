@@ -255,6 +255,12 @@ def ratios_to_passive(metrics: dict, passive: dict, keys=RATIO_KEYS) -> dict:
     out = {}
     for k in keys:
         if k in metrics and k in passive:
-            num, den = jnp.asarray(metrics[k], float), jnp.asarray(passive[k], float)
-            out[k] = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), jnp.nan)
+            out[k] = passive_ratio(jnp.asarray(metrics[k], float), jnp.asarray(passive[k], float))
     return out
+
+
+def passive_ratio(value, passive_value, xp=jnp):
+    """`value / passive_value`, NaN where the passive value is not > 0: the ratio rule of
+    `ratios_to_passive` and of the sweep's `passive_ratio_summary`. `xp`: `jax.numpy`, or
+    `numpy` for host arrays."""
+    return xp.where(passive_value > 0, value / xp.where(passive_value > 0, passive_value, 1.0), xp.nan)

@@ -66,7 +66,7 @@ from .spec import spec_hash as spec_hash
 from .summary import PERCENTILES as PERCENTILES
 from .summary import RATIO_METRICS as RATIO_METRICS
 from .summary import SUMMARY_METRICS as SUMMARY_METRICS
-from .summary import ratios_to_passive as ratios_to_passive
+from .summary import passive_ratio_summary as passive_ratio_summary
 from .summary import status_counts as status_counts
 from .summary import summarize as summarize
 
@@ -82,7 +82,7 @@ __all__ = [
     "spec_hash",
     "assemble",
     "summarize",
-    "ratios_to_passive",
+    "passive_ratio_summary",
     "status_counts",
     "to_host",
 ]

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from ..metrics import passive_ratio
 from ..simulate import STATUS_NAMES
 from .plan import SweepPlan
 
@@ -92,15 +93,20 @@ def summarize(plan: SweepPlan, cols: dict[str, np.ndarray]) -> dict:
         out["controllers"][name] = d
     passive = [c["name"] for c in plan.cfg["controllers"] if c["kind"] == "passive"]
     if passive:
-        out["ratio_to_passive"] = ratios_to_passive(plan, cols, passive[0])
+        out["ratio_to_passive"] = passive_ratio_summary(plan, cols, passive[0])
     return out
 
 
-def ratios_to_passive(plan: SweepPlan, cols: dict[str, np.ndarray], passive: str) -> dict:
-    """Per controller and metric of `RATIO_METRICS`, the ratio to the passive controller's value
-    on the same scenario, over the scenarios where both runs have status `ok` and finite,
-    positive values: `n`, `median`, `min`, `max` (with its swept values) and `n_below_1` (the
-    scenarios where the controller beats passive). Below 1 is better for every one of them."""
+def passive_ratio_summary(plan: SweepPlan, cols: dict[str, np.ndarray], passive: str) -> dict:
+    """Per controller and metric of `RATIO_METRICS`, the statistics of its ratio to the passive
+    controller's value on the same scenario, over the scenarios where both runs have status `ok`
+    and finite, positive values: `n`, `median`, `min`, `max` (with its swept values) and
+    `n_below_1` (the scenarios where the controller beats passive). Below 1 is better for every
+    one of them.
+
+    Each ratio is `metrics.passive_ratio`, the rule of `metrics.ratios_to_passive`; this is a
+    summary over the sweep's scenarios of those per-scenario ratios, not the ratios themselves,
+    hence its own name."""
     out = {"reference": passive}
     ref = cols["controller"] == passive
     ref_ok = cols["status"][ref] == "ok"
@@ -114,7 +120,7 @@ def ratios_to_passive(plan: SweepPlan, cols: dict[str, np.ndarray], passive: str
             a = np.asarray(cols[metric][sel], dtype=float)
             b = np.asarray(cols[metric][ref], dtype=float)
             good = ok & np.isfinite(a) & np.isfinite(b) & (b > 0)
-            r = a[good] / b[good]
+            r = passive_ratio(a[good], b[good], np)
             entry = {"n": int(good.sum())}
             if r.size:
                 i = int(cols["scenario"][sel][good][np.argmax(r)])
