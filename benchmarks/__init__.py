@@ -41,9 +41,10 @@ def run_child(code: str, *args: str, env: dict | None = None, timeout: float = 3
 
 def isa_env(isa: str, *flags: str) -> dict:
     """The environment of a child process that imports avss_jax at the instruction-set setting
-    `isa`: `"default"` (avss_jax's own, `_runtime`: XLA's CPU code capped at SSE4.2) or
-    `"native"` (`AVSS_XLA_ISA=native`). The setting acts when avss_jax is imported, so a
-    `--xla_cpu_max_isa` inherited in `XLA_FLAGS` (the parent imported avss_jax) is removed, as is
+    `isa`: `"native"` (the default: XLA compiles for this CPU) or `"sse4_2"`
+    (`AVSS_XLA_ISA=SSE4_2`: XLA's CPU code capped at SSE4.2, no FMA). The setting acts when the
+    process sets up XLA (`_runtime.configure_xla`), so a `--xla_cpu_max_isa` inherited in
+    `XLA_FLAGS` is removed, as is
     any flag of the same name as one of `flags`, which are appended; every core is a host device
     unless `XLA_FLAGS` names a count."""
     env = dict(os.environ)
@@ -53,8 +54,8 @@ def isa_env(isa: str, *flags: str) -> dict:
         kept.append(f"--xla_force_host_platform_device_count={os.cpu_count()}")
     env["XLA_FLAGS"] = " ".join(kept + list(flags))
     env.pop("AVSS_XLA_ISA", None)
-    if isa == "native":
-        env["AVSS_XLA_ISA"] = "native"
+    if isa == "sse4_2":
+        env["AVSS_XLA_ISA"] = "SSE4_2"
     return env
 
 

@@ -140,40 +140,40 @@ print("JSON" + json.dumps(out))
 """
 
 
-ISAS = ("default", "native")  # the child's XLA CPU instruction set: avss_jax's cap, or lifted
+ISAS = ("sse4_2", "native")  # the child's XLA CPU instruction set: capped, or the default
 
 
-def child(quick: bool, isa: str = "default", full_paths: bool = True) -> dict:
-    """One child process. `isa`: `"default"`, avss_jax's own setting (`_runtime`: XLA's CPU
-    code capped at SSE4.2, no FMA, for the same bits on every x86-64 machine), or `"native"`
-    (`AVSS_XLA_ISA=native`: XLA compiles for this CPU, as Numba always does). The setting acts
+def child(quick: bool, isa: str = "sse4_2", full_paths: bool = True) -> dict:
+    """One child process. `isa`: `"sse4_2"` (`AVSS_XLA_ISA=SSE4_2`: XLA's CPU code capped at
+    SSE4.2, no FMA, the same bits on every x86-64 machine), or `"native"` (the default: XLA
+    compiles for this CPU, as Numba always does). The setting acts
     when avss_jax is imported, so each needs its own process (`benchmarks.isa_env`). `full_paths`: also time
     `vmap(simulate)`."""
     return run_child(_CHILD, json.dumps(quick), json.dumps(full_paths), env=isa_env(isa))
 
 
-LABEL = {"default": "capped SSE4.2 (default)", "native": "native ISA (AVSS_XLA_ISA=native)"}
+LABEL = {"sse4_2": "capped SSE4.2 (AVSS_XLA_ISA=SSE4_2)", "native": "native ISA (default)"}
 
 
 def run(quick: bool = True) -> dict:
     """Both instruction-set settings of JAX (`child`), each against Numba in its own process.
-    Rows and targets name the setting: the plain target names are the default (capped) JAX,
-    `*.native_isa` the lifted one; Numba compiles for the native ISA in both."""
+    Rows and targets name the setting: the plain target names are the capped JAX, `*.native_isa`
+    the default, native one; Numba compiles for the native ISA in both."""
     import importlib.util
 
     if importlib.util.find_spec("numba") is None:
         msg = 'numba is not installed: pip install -e ".[bench]"'
         return {"rows": [("numba", "skipped", "-", msg)], "raw": {"skipped": msg}}
     raw = {
-        "isa_note": "default: avss_jax's XLA_FLAGS --xla_cpu_max_isa=SSE4_2 (avss_jax._runtime, the "
-        "setting of every avss command); native: AVSS_XLA_ISA=native, XLA compiles for this CPU; "
+        "isa_note": "sse4_2: AVSS_XLA_ISA=SSE4_2, XLA_FLAGS --xla_cpu_max_isa=SSE4_2 "
+        "(avss_jax._runtime); native: the default, XLA compiles for this CPU; "
         "Numba always compiles for this CPU",
     }
     rows, targets = [], []
     for isa in ISAS:
-        res = child(quick, isa, full_paths=isa == "default")
+        res = child(quick, isa, full_paths=isa == "sse4_2")
         raw[isa] = res
-        suffix = "" if isa == "default" else ".native_isa"
+        suffix = "" if isa == "sse4_2" else ".native_isa"
         tag = f"jax {LABEL[isa]} [{res.get('xla_isa')}]"
         for name in ("pid", "fbl"):
             one = res[f"one/{name}"]

@@ -99,20 +99,20 @@ def scan_ir(dump: str, module: str = "jit_loop") -> dict:
 
 
 def child(name: str, B: int, isa: str) -> dict:
-    """One child process: `isa` is `"default"` (avss_jax's SSE4.2 cap) or `"native"`."""
+    """One child process: `isa` is `"sse4_2"` (`AVSS_XLA_ISA=SSE4_2`) or `"native"` (the default)."""
     with tempfile.TemporaryDirectory() as dump:
         env = isa_env(isa, f"--xla_dump_to={dump}")
         return run_child(_CHILD, name, str(B), dump, env=env, timeout=1800)
 
 
-LABEL = {"default": "capped SSE4.2 (default)", "native": "native ISA (AVSS_XLA_ISA=native)"}
+LABEL = {"sse4_2": "capped SSE4.2 (AVSS_XLA_ISA=SSE4_2)", "native": "native ISA (default)"}
 
 
 def profile(names=("pid", "fbl"), B: int = 4096) -> list[dict]:
     """`child` for each controller in `names` at both settings, with the row it gives."""
     out = []
     for name in names:
-        for isa in ("default", "native"):
+        for isa in ("sse4_2", "native"):
             r = child(name, B, isa)
             tp, k = r["traj_per_s"], r["kernels"]
             jax_, free, nb = tp["jax_batch_metrics"], tp["jax_sqrt_free"], tp["numba_prange"]
