@@ -12,9 +12,10 @@ jax.config.update("jax_enable_x64", True)
 
 import avss_jax as av
 
-cfg, scen = av.load_config("configs/paper.toml")
-sol, metrics = av.evaluate_jit(scen.plant, scen.road, scen.controllers["fbl"], scen.reference,
-                               scen.sim, scen.metrics)
+cfg, scen = av.load_config("configs/paper.toml", ["sim.t_final=2.0"])
+sol, metrics = av.evaluate_jit(scen.plant, scen.road, scen.controllers["fbl_fast"],
+                               scen.reference, scen.sim, scen.metrics)
+print(float(metrics["J"]), float(metrics["rise_time_s"]))
 ```
 
 The entry points (`simulate`, `evaluate`, `loop_metrics`, `batch_metrics`, `evaluate_members`,
