@@ -59,8 +59,8 @@ from jaxtyping import Array, Float
 
 from ._x64 import require_x64
 from .comfort import weighted_rms
-from .controllers.fbl import FBL, lie_derivatives
-from .controllers.fbl_sky import SkyFBL, sky_lie_derivatives
+from .controllers.fbl import FBL
+from .controllers.fbl_sky import SkyFBL
 from .ensemble import perturb
 from .experiment import evaluate
 from .metrics import (
@@ -350,12 +350,9 @@ def scenario_loss(theta, problem: Problem, plant, road, settings: TuneSettings):
     rise_t, over_t = settings.targets(ms)
     p_rise = jnp.sum(jnp.where(valid, _hinge(rise / rise_t - 1.0, b), 0.0))
     p_over = jnp.sum(jnp.where(valid, _hinge(over / over_t - 1.0, b), 0.0))
-    if isinstance(ctrl, SkyFBL):  # the same Lg Lf^3 h as the travel's, computed as the loop does
-        _, g = jax.vmap(lambda x: sky_lie_derivatives(x, ctrl.model, ctrl.sky))(sol.x)
-        _, g0 = sky_lie_derivatives(jnp.zeros(6), ctrl.model, ctrl.sky)
-    else:
-        _, g = jax.vmap(lambda x: lie_derivatives(x, ctrl.model))(sol.x)
-        _, g0 = lie_derivatives(jnp.zeros(6), ctrl.model)
+    # `Lg Lf^3 h` of the controller's own output (`AbstractFBL.lie`), as the loop computes it
+    g = jax.vmap(lambda x: ctrl.lie(x, 0.0)[2])(sol.x)
+    g0 = ctrl.lie(jnp.zeros(6), 0.0)[2]
     kg = settings.kappa_guard
     p_guard = jnp.mean(jax.nn.sigmoid((ctrl.g_floor - jnp.abs(g / g0)) / kg))
     p_sat = jnp.mean(jax.nn.sigmoid((jnp.abs(sol.u) / ctrl.u_max - math.tanh(1.0)) / kg))
