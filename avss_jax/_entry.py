@@ -11,8 +11,9 @@ ignored in ...", and the run went on to exit 0). A handler raising `Terminated` 
 SIGHUP met the same fate. So the command's handlers never raise:
 
 - SIGINT, SIGTERM and SIGHUP (one the parent ignored stays ignored, as under `nohup`) go to
-  `_handler`, installed before any heavy import. The first signal decides: every later one is
-  ignored (`SIG_IGN`) while the process ends.
+  `_handler`, installed before any heavy import. The first signal to arrive decides (read from
+  the wakeup pipe, `_first_arrived`): every later one is ignored (`SIG_IGN`) while the process
+  ends.
 - It ends the process there and then: child processes (figure workers) are killed, the
   registered clean-ups run (`register`: `cli.common` removes its temporary output folders), the
   buffered output is flushed, one line goes to stderr (`avss: interrupted`, or
@@ -51,8 +52,31 @@ def install() -> bool:
     for s in SIGNALS:
         if signal.getsignal(s) is not signal.SIG_IGN:
             signal.signal(s, _handler)
+    try:  # the C-level handler writes each signal's number here, in the order they arrive
+        r, w = os.pipe()
+        os.set_blocking(r, False)
+        os.set_blocking(w, False)
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+        _STATE["wakeup"] = r
+    except (OSError, ValueError):
+        pass
     _STATE["installed"] = True
     return True
+
+
+def _first_arrived(signum: int) -> int:
+    """The signal that arrived first. CPython runs the Python handlers of signals that are
+    pending together in the order of their numbers, not of their arrival (a SIGTERM and a SIGINT
+    5 ms later, both during a long compile, run SIGINT's handler first); the wakeup pipe has the
+    arrival order."""
+    try:
+        data = os.read(_STATE["wakeup"], 64)
+    except (KeyError, OSError):
+        return signum
+    for b in data:
+        if b in SIGNALS:
+            return b
+    return signum
 
 
 def installed() -> bool:
@@ -81,6 +105,7 @@ def _handler(signum, frame, _exit=os._exit, _write=os.write):
     # `_exit` and `_write` are bound here: at interpreter teardown module globals may be gone.
     if _STATE["signum"] is not None:
         return
+    signum = _first_arrived(signum)
     _STATE["signum"] = signum
     try:
         try:

@@ -140,7 +140,7 @@ def test_signal_during_the_work(earlier):
     assert sorted(os.listdir(parent)) == ["out"]
 
 
-# -- the handler itself, without JAX (loaded by its path: `import avss_jax._entry` imports JAX) ---
+# -- the handler itself, without JAX or the package (the module loaded by its path) -------------
 
 _PRELUDE = f"""
 import importlib.util, os, signal, subprocess, sys, time
@@ -168,6 +168,23 @@ def cb(phase, info):
 gc.callbacks.append(cb)
 e.install()
 gc.collect()
+print("went on", flush=True)
+"""
+    )
+    assert r.returncode == 143, (r.returncode, r.stderr)
+    assert r.stderr == "avss: terminated (SIGTERM)\n" and "went on" not in r.stdout, (r.stdout, r.stderr)
+
+
+def test_the_first_signal_to_arrive_decides():
+    """A SIGTERM and a SIGINT 5 ms later, both while the main thread is inside one long C call
+    (as in a compile): CPython runs SIGINT's handler first (pending handlers go by signal
+    number), yet the exit is SIGTERM's, the first to arrive."""
+    r = _script(
+        """
+e.install()
+pid = os.getpid()
+subprocess.Popen(["sh", "-c", f"sleep 0.3; kill -TERM {pid}; sleep 0.005; kill -INT {pid}"])
+sum(range(3 * 10**8))  # one C call: no handler runs until it returns
 print("went on", flush=True)
 """
     )
