@@ -48,6 +48,7 @@ import json
 import math
 import os
 import re
+import shutil
 import sys
 
 import numpy as np
@@ -94,6 +95,8 @@ ROOT = published.ROOT
 CONFIGS = os.path.join(ROOT, "configs")
 BENCH_RESULTS = os.path.join(ROOT, "benchmarks", "results.json")
 BENCH_SWEEP = os.path.join(ROOT, "benchmarks", "sweep_full.json")
+# Figures published with a section's block by `--update-readme`: (from --out, to the repository)
+FIGURES = {"paper": (("run_paper/figures/travel_fbl_2dof.png", "docs/img/travel_fbl_2dof.png"),)}
 # How a fresh run is compared with each published block (`experiments/published.py`); a section
 # not named here is exact. Chaotic: the travel-only FBLs (`fbl_fast`, `fbl_tuned`, the `fbl` of the
 # sweep), NN predictive control and the continuous NN-FBL, which a 1e-14 change of the plant moves
@@ -1092,6 +1095,11 @@ def main(argv=None) -> int:
     blocks = run(args.out, args.only)
     if args.update_readme:
         files = published.write_blocks(blocks)
+        for name in blocks:
+            for src, dst in FIGURES.get(name, ()):
+                os.makedirs(os.path.dirname(os.path.join(ROOT, dst)), exist_ok=True)
+                shutil.copyfile(os.path.join(args.out, src), os.path.join(ROOT, dst))
+                files.append(dst)
         print(f"[reproduce] updated {', '.join(blocks)} in {', '.join(files)}", file=sys.stderr)
     print(f"[reproduce] wrote {args.out}/ ({', '.join(f'{b}.md' for b in blocks)}, results.json)")
     return 0
