@@ -269,6 +269,29 @@ class FBL(AbstractFBL):
         return L[:4], L[4], g
 
 
+def check_law_keys(cfg) -> None:
+    """Validate the config keys of the FBL law that every FBL kind has (`AbstractFBLConfig`,
+    `nnfbl_continuous.NNFBLContinuousConfig`): four `poles` and a positive `prefilter_pole`."""
+    _poles.check(cfg.poles, 4)
+    if not cfg.prefilter_pole > 0:
+        raise ParameterError("prefilter_pole", f"must be > 0, got {cfg.prefilter_pole}")
+
+
+def law_fields(cfg, ctx: BuildContext) -> dict:
+    """The `AbstractFBL` fields from those keys (`poles`, `prefilter_pole`, `g_floor`, `u_max`,
+    `saturate`) and the scenario (`ctx.model`, `ctx.u_max` where `u_max` is not given)."""
+    re, im = _poles.to_arrays(cfg.poles)
+    return dict(
+        model=ctx.model,
+        poles_re=re,
+        poles_im=im,
+        prefilter=Prefilter(cfg.prefilter_pole),
+        g_floor=cfg.g_floor,
+        u_max=ctx.u_max if cfg.u_max is None else cfg.u_max,
+        saturate=cfg.saturate,
+    )
+
+
 class AbstractFBLConfig(AbstractControllerConfig):
     """The `[[controllers]]` keys shared by the exact FBL kinds (`fbl`, `fbl_sky`): the four
     `poles` of eq (42) (numbers or `[re, im]` pairs), the reference `prefilter_pole` (rad/s),
@@ -286,22 +309,10 @@ class AbstractFBLConfig(AbstractControllerConfig):
     feedforward_w: bool = FBL.feedforward_w
 
     def __check_init__(self):
-        _poles.check(self.poles, 4)
-        if not self.prefilter_pole > 0:
-            raise ParameterError("prefilter_pole", f"must be > 0, got {self.prefilter_pole}")
+        check_law_keys(self)
 
     def _fields(self, ctx: BuildContext) -> dict:
-        re, im = _poles.to_arrays(self.poles)
-        return dict(
-            model=ctx.model,
-            poles_re=re,
-            poles_im=im,
-            prefilter=Prefilter(self.prefilter_pole),
-            g_floor=self.g_floor,
-            u_max=ctx.u_max if self.u_max is None else self.u_max,
-            saturate=self.saturate,
-            feedforward_w=self.feedforward_w,
-        )
+        return dict(law_fields(self, ctx), feedforward_w=self.feedforward_w)
 
     @abc.abstractmethod
     def build(self, ctx: BuildContext): ...

@@ -19,13 +19,11 @@ from typing import ClassVar
 
 import equinox as eqx
 
-from .. import poles as _poles
 from ..nn_lie import LieNetworks
-from ..params import ParameterError
 from ..reference import Prefilter
 from ..schema import ConfigPath, Poles
 from ._base import AbstractControllerConfig, BuildContext
-from .fbl import AbstractFBL, lie_derivatives
+from .fbl import AbstractFBL, check_law_keys, law_fields, lie_derivatives
 from .nnfbl import required_file
 
 PREFILTER_POLE = 80.0  # rad/s, the default reference prefilter of `NNFBLContinuous`
@@ -60,21 +58,9 @@ class NNFBLContinuousConfig(AbstractControllerConfig):
 
     def __check_init__(self):
         required_file(self.model_file, "Lie networks written by `avss identify`, kind = 'lie'")
-        _poles.check(self.poles, 4)
-        if not self.prefilter_pole > 0:
-            raise ParameterError("prefilter_pole", f"must be > 0, got {self.prefilter_pole}")
+        check_law_keys(self)
 
     def build(self, ctx: BuildContext) -> NNFBLContinuous:
         """The controller; `ctx.model` (the smoothed design model) gives the measured `y^(i)`."""
         nets, _ = ctx.load("lie", "model_file", self.model_file)
-        re, im = _poles.to_arrays(self.poles)
-        return NNFBLContinuous(
-            nets=nets,
-            model=ctx.model,
-            poles_re=re,
-            poles_im=im,
-            prefilter=Prefilter(self.prefilter_pole),
-            g_floor=self.g_floor,
-            u_max=ctx.u_max if self.u_max is None else self.u_max,
-            saturate=self.saturate,
-        )
+        return NNFBLContinuous(nets=nets, **law_fields(self, ctx))
