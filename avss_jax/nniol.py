@@ -227,24 +227,12 @@ class NNIOLModel(eqx.Module):
         structure = NNIOLStructure() if structure is None else structure
         scaling = Scaling() if scaling is None else scaling
         kf, kg = jr.split(key)
-        f = eqx.nn.MLP(
-            in_size=structure.n_phi_f,
-            out_size="scalar",
-            width_size=structure.hidden_f,
-            depth=1,
-            activation=jnp.tanh,
-            dtype=dtype,
-            key=kf,
-        )
-        g = eqx.nn.MLP(
-            in_size=structure.n_phi_g,
-            out_size="scalar",
-            width_size=structure.hidden_g,
-            depth=1,
-            activation=jnp.tanh,
-            dtype=dtype,
-            key=kg,
-        )
+
+        def mlp(n_in, width, k):  # one hidden tanh layer, a linear output neuron (eq (49))
+            return eqx.nn.MLP(n_in, "scalar", width, 1, activation=jnp.tanh, dtype=dtype, key=k)
+
+        f = mlp(structure.n_phi_f, structure.hidden_f, kf)
+        g = mlp(structure.n_phi_g, structure.hidden_g, kg)
         return cls(structure=structure, scaling=scaling, f=f, g=g)
 
     def _scale_phi(self, phi: Array, n_y: int) -> Array:
