@@ -3,23 +3,23 @@
 Every numeric field is a JAX array, so a sweep over any of them is traced, not recompiled
 (a Python float on an `eqx.Module` would be a compile-time constant).
 
-Beyond Table 1 there are explicit fields for what the paper leaves implicit (MODEL-NOTES 3, 4):
+Beyond Table 1 there are explicit fields for what the paper leaves implicit (docs/model.md#valve-range,
+docs/model.md#smoothing):
 
 - `Kv` — valve gain in eq (4): `dx6/dt = (sat(Kv u) - x6) / tau`. The paper has none, so the
   default is `Kv = 1` and `u` is the spool-position command in metres.
 - `u_max` — the input limit, `|u| <= u_max`, and the normaliser of `u` in J (eq (17)). Default
-  `1e-3` (1 mm of spool), the paper's "10 V" full scale: MODEL-NOTES 3 measured that `u = 1e-3`
-  already drives the pressure to the supply limit, so a larger opening buys no force, only flow.
-  We measured FBL and PID at 1e-3, 2e-3, 3e-3 and 5e-3 under the bump (README): above 1e-3 the
-  exact FBL is driven past the supply pressure by the bump and loses the travel limit more
-  often, and the PID limit-cycles at the rail.
+  `1e-3` (1 mm of spool), the paper's "10 V" full scale: `u = 1e-3` already drives the pressure
+  to the supply limit, so a larger opening buys no force, only flow; above it the exact FBL is
+  driven past the supply pressure by the bump and loses the travel limit more often, and the PID
+  limit-cycles at the rail (docs/model.md#valve-range).
 - `x6_max` — the valve (spool travel) limit: the spool command `Kv u` is clipped to `±x6_max`
   before the first-order valve lag, so `|x6| <= x6_max` for all time. Default `1e-3` m.
-- `eps_v`, `eps_x6`, `eps_p` — smoothing scales for the non-smooth terms (MODEL-NOTES 4). Zero
+- `eps_v`, `eps_x6`, `eps_p` — smoothing scales for the non-smooth terms (docs/model.md#smoothing). Zero
   means the exact terms as printed; see `avss_jax.plant` for the smooth forms. Defaults are zero
   (exact); `PlantParams.smoothed()` gives the documented smooth defaults used for Lie derivatives
   and gradients.
-- `bypass` — the passive baseline (issue 17): 0 (default) puts the actuator in the load path, as
+- `bypass` — the passive baseline: 0 (default) puts the actuator in the load path, as
   in eqs (1)-(4); 1 opens a bypass between the two chambers, so no pressure difference builds
   (`dx5/dt` of eq (3) is multiplied by `1 - bypass`, and `x5` stays at its initial value, 0) and
   the strut carries only the Table 1 spring and damper of eqs (1)-(2). That is the suspension the
@@ -35,7 +35,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-# Smoothing scales used by `PlantParams.smoothed()` (MODEL-NOTES 4). Chosen small against the
+# Smoothing scales used by `PlantParams.smoothed()` (docs/model.md#smoothing). Chosen small against the
 # signals they smooth: 1 mm/s of strut velocity (the bump drives ~0.5 m/s), 1 micrometre of spool
 # (the valve range is 5 mm), 1 kPa of valve pressure drop (Ps is 10.3 MPa).
 SMOOTH_EPS_V = 1e-3
@@ -53,7 +53,7 @@ class PlantParams(eqx.Module):
     Field names follow Table 1: `ms, mu, ks_lin, ks_nl, kt, bs_lin, bs_nl, bs_sym, alpha, beta,
     gamma, A, Ps, tau`, plus `Kv, u_max, x6_max, eps_v, eps_x6, eps_p` (module docstring).
 
-    The sign convention is the consistent one of MODEL-NOTES 1 (Fialho & Balas 2002): the body
+    The sign convention is the consistent one (docs/model.md#actuator-sign; Fialho & Balas 2002): the body
     gets `+A x5`, the wheel `-A x5`. Under it a positive `u` makes the travel `y = x2 - x1`
     negative (the strut extends).
     """
@@ -91,7 +91,7 @@ class PlantParams(eqx.Module):
         eps_x6: float = SMOOTH_EPS_X6,
         eps_p: float = SMOOTH_EPS_P,
     ) -> PlantParams:
-        """The same plant with the smooth terms of MODEL-NOTES 4 (defaults in this module)."""
+        """The same plant with the smooth terms of docs/model.md#smoothing (defaults in this module)."""
         return dataclasses.replace(self, eps_v=eps_v, eps_x6=eps_x6, eps_p=eps_p)
 
 

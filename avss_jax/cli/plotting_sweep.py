@@ -8,10 +8,10 @@ returns and writes PNGs.
   limit, ...) are marked with a black cross. With one swept key the "heatmaps" are curves.
 - `heatmap_pass_fail.png`: meets the requirements (rise time and overshoot), misses them, or the
   run failed; for a grid with other swept keys, the fraction of passing scenarios in the cell.
-- `heatmap_body_acc_wk_rms.png`, `heatmap_tyre_load_rms_ratio.png` (issue 17, when the table has
+- `heatmap_body_acc_wk_rms.png`, `heatmap_tyre_load_rms_ratio.png` (when the table has
   them): ISO 2631 Wk-weighted body acceleration RMS and RMS dynamic tyre load over static, drawn
   as above; with a passive controller in the sweep, as ratios to passive on the same scenario.
-- `comfort_scatter.png` (issue 17): comfort against road holding, one point per controller and
+- `comfort_scatter.png`: comfort against road holding, one point per controller and
   scenario: x the Wk-weighted body acceleration RMS (its ratio to passive when the sweep has a
   passive controller), y the RMS and (second panel) peak dynamic tyre load over static.
 - `distributions.png`: per controller, the distribution of each metric, and the status counts.
