@@ -88,7 +88,7 @@ _EXPORTS = {
     "evaluate_members": ".ensemble",
     "plan_sweep": ".sweep",
     "ChunkRunner": ".sweep",
-    "TuneSettings": ".tune",
+    "TuneSettings": ".tune_settings",
     "run_identification": ".identification",
 }
 _MODULES = ("plant", "ensemble", "sweep", "tune", "identification", "config", "controllers")
@@ -206,4 +206,4 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .simulate import simulate_jit as simulate_jit
     from .sweep import ChunkRunner as ChunkRunner
     from .sweep import plan_sweep as plan_sweep
-    from .tune import TuneSettings as TuneSettings
+    from .tune_settings import TuneSettings as TuneSettings

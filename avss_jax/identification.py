@@ -29,29 +29,19 @@ import equinox as eqx
 import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
+from jaxtyping import PRNGKeyArray
 
 from ._x64 import require_x64
-from .controllers import AbstractController
-from .controllers.excited import Excited
 from .controllers.pid import PID
+from .identification_data import decimate, excitation_signal, generate_data, split
+from .identification_validate import validate
 from .lm import Marq, result_code
-from .nniol import NNIOLModel, make_regressors
 from .params import ParameterError, PlantParams
 from .reference import StepSequence
-from .roads import AbstractRoad, Flat
-from .simulate import Simulator, simulate
+from .roads import AbstractRoad
 
 __all__ = [
     "IdentifySettings",
-    "multilevel_steps",
-    "prbs",
-    "generate_data",
-    "decimate",
-    "split",
-    "normalised_fit",
-    "correlations",
-    "validate",
     "identify_solver",
     "run_identification",
 ]
@@ -157,209 +147,6 @@ class IdentifySettings(eqx.Module):
             )
 
 
-def multilevel_steps(
-    key: PRNGKeyArray, n: int, amplitude: float, hold_min: int, hold_max: int
-) -> Float[Array, " n"]:
-    """Multi-level pseudo-random steps: levels `U(-amplitude, amplitude)`, random hold lengths.
-
-    **Arguments:**
-
-    - `key`: PRNG key (the whole signal is a function of it).
-    - `n`: number of samples.
-    - `amplitude`: the largest level (keep it `<= u_max`).
-    - `hold_min`, `hold_max`: the range of hold lengths in samples (`1 <= hold_min <= hold_max`).
-
-    **Returns:**
-
-    The signal, `(n,)`.
-    """
-    if not 1 <= hold_min <= hold_max:
-        raise ValueError(f"need 1 <= hold_min <= hold_max, got {hold_min}, {hold_max}")
-    n_seg = n // hold_min + 1
-    k_len, k_lev = jr.split(key)
-    lengths = jr.randint(k_len, (n_seg,), hold_min, hold_max + 1)
-    levels = jr.uniform(k_lev, (n_seg,), minval=-amplitude, maxval=amplitude)
-    idx = jnp.searchsorted(jnp.cumsum(lengths), jnp.arange(n), side="right")
-    return levels[idx]
-
-
-def prbs(key: PRNGKeyArray, n: int, amplitude: float, hold: int) -> Float[Array, " n"]:
-    """Pseudo-random binary sequence `±amplitude`, one fair coin per `hold` samples.
-
-    **Arguments:**
-
-    - `key`: PRNG key.
-    - `n`: number of samples.
-    - `amplitude`: the level.
-    - `hold`: minimum dwell in samples (the bit period).
-
-    **Returns:**
-
-    The signal, `(n,)`.
-    """
-    if hold < 1:
-        raise ValueError(f"need hold >= 1, got {hold}")
-    bits = jr.bernoulli(key, 0.5, (n // hold + 1,))
-    return amplitude * jnp.where(jnp.repeat(bits, hold)[:n], 1.0, -1.0)
-
-
-def generate_data(
-    plant: PlantParams,
-    excitation: Float[ArrayLike, " n"],
-    *,
-    Ts: float = 1e-3,
-    hold: int = 1,
-    mode: str = "closed",
-    base: AbstractController | None = None,
-    reference: StepSequence | None = None,
-    road: AbstractRoad | None = None,
-) -> dict[str, Array]:
-    """Drive the simulated plant with `excitation` and record `(y, u)` at every `Ts`.
-
-    **Arguments:**
-
-    - `plant`: the true plant.
-    - `excitation`: the input signal at `Ts` (length sets the horizon).
-    - `Ts`: simulation sample time (Table 3: 1 ms).
-    - `hold`: ZOH factor: the input changes only every `hold` samples (model sample time
-      `hold * Ts`; `decimate(..., hold)` then gives the model-rate record).
-    - `mode`: `"closed"` (excitation added to a stabilising controller) or `"open"`.
-    - `base`: the stabilising controller in closed loop (default: the ZN-tuned PID).
-    - `reference`: what `base` tracks (default: none, `y_ref = 0`).
-    - `road`: the road (default flat).
-
-    **Returns:**
-
-    A dict with `t, y, u, w, y_ref` (each `(n,)`), `status` and `k_fail`.
-    """
-    if mode not in ("closed", "open"):
-        raise ValueError(f"mode must be 'closed' or 'open', got {mode!r}")
-    excitation = jnp.asarray(excitation, dtype=float)
-    n = excitation.shape[0]
-    if mode == "closed" and base is None:
-        base = PID(Kp=0.767, Ti=0.026, Td=0.0065, alpha=0.047, u_max=plant.u_max, direction=-1.0)
-    ctrl = Excited(excitation, base if mode == "closed" else None, plant.u_max, hold)
-    sim = Simulator(t_final=n * Ts, Ts=Ts, travel_limit=1.0)
-    reference = StepSequence([0.0], [0.0]) if reference is None else reference
-    road = Flat() if road is None else road
-    sol = _simulate_jit(plant, road, ctrl, reference, sim)
-    return {
-        "t": sol.t,
-        "y": sol.y,
-        "u": sol.u,
-        "w": sol.w,
-        "y_ref": sol.y_ref,
-        "status": sol.status,
-        "k_fail": sol.k_fail,
-    }
-
-
-_simulate_jit = eqx.filter_jit(simulate)
-
-
-def decimate(x: Float[ArrayLike, " n"], factor: int) -> Float[Array, " m"]:
-    """Every `factor`-th sample (the model-rate record of a ZOH input held `factor` samples)."""
-    return jnp.asarray(x)[::factor]
-
-
-def split(y: ArrayLike, u: ArrayLike, train_fraction: float = 0.7):
-    """Split records into a training and a validation part (contiguous, training first).
-
-    **Returns:** `((y_train, u_train), (y_val, u_val))`.
-    """
-    if not 0 < train_fraction < 1:
-        raise ValueError(f"train_fraction must be in (0, 1), got {train_fraction}")
-    y, u = jnp.asarray(y), jnp.asarray(u)
-    n = int(round(train_fraction * y.shape[0]))
-    return (y[:n], u[:n]), (y[n:], u[n:])
-
-
-def normalised_fit(target: ArrayLike, prediction: ArrayLike) -> float:
-    """`1 - ||target - prediction|| / ||target - mean(target)||` (1 is perfect; can be < 0)."""
-    t = np.asarray(target, dtype=float)
-    p = np.asarray(prediction, dtype=float)
-    den = np.linalg.norm(t - t.mean())
-    return float(1.0 - np.linalg.norm(t - p) / den) if den > 0 else float("nan")
-
-
-def correlations(e: ArrayLike, u: ArrayLike, max_lag: int = 25) -> dict[str, np.ndarray | float]:
-    """Normalised residual auto-correlation and residual-input cross-correlation (NNSYSID `nnvalid`).
-
-    **Arguments:**
-
-    - `e`: residuals, `(N,)`.
-    - `u`: the input aligned with `e`, `(N,)`.
-    - `max_lag`: largest lag.
-
-    **Returns:**
-
-    `{"lags_ee": 0..L, "r_ee", "lags_ue": -L..L, "r_ue", "band"}` with `band = 1.96/sqrt(N)`,
-    `r_ee[0] = 1`, `r_ue[tau] = corr(u(k - tau), e(k))`.
-    """
-    e = np.asarray(e, dtype=float) - np.mean(e)
-    u = np.asarray(u, dtype=float) - np.mean(u)
-    n = e.shape[0]
-    se, su = np.sqrt(np.sum(e * e)), np.sqrt(np.sum(u * u))
-    r_ee = np.array([np.sum(e[tau:] * e[: n - tau]) for tau in range(max_lag + 1)]) / max(se * se, 1e-300)
-    lags = np.arange(-max_lag, max_lag + 1)
-    r_ue = np.array(
-        [np.sum(e[t:] * u[: n - t]) if t >= 0 else np.sum(e[: n + t] * u[-t:]) for t in lags]
-    ) / max(se * su, 1e-300)
-    return {
-        "lags_ee": np.arange(max_lag + 1),
-        "r_ee": r_ee,
-        "lags_ue": lags,
-        "r_ue": r_ue,
-        "band": 1.96 / np.sqrt(n),
-    }
-
-
-def validate(model: NNIOLModel, y: ArrayLike, u: ArrayLike, max_lag: int = 25) -> dict:
-    """The three fits and the residual correlations of `model` on the record `(y, u)`.
-
-    **Returns:**
-
-    A dict: `fit_one_step` (of `y`), `fit_increment` (of `y(k) - y(k-1)`), `fit_free_run`,
-    `nsse_one_step` (NNSYSID's normalised SSE `sum e^2 / (2N)` in the model's scaled units),
-    `rmse_one_step`, `rmse_free_run` (m), the arrays `y`, `yhat_one_step`, `y_free_run`, `e`,
-    and the `correlations` entries, plus `frac_outside_ee` / `frac_outside_ue`: the share of
-    nonzero lags outside the 95 % band.
-    """
-    y = jnp.asarray(y, dtype=float)
-    u = jnp.asarray(u, dtype=float)
-    lag = model.structure.max_lag
-    _, _, u_lag, target = make_regressors(y, u, model.structure)
-    yhat = model.predict_one_step(y, u)
-    y_prev = y[lag - 1 : -1]
-    free = model.simulate(y[:lag], u)
-    e = np.asarray(target - yhat)
-    corr = correlations(e, np.asarray(u_lag), max_lag)
-    band = corr["band"]
-    finite = bool(np.all(np.isfinite(np.asarray(free))))
-    return {
-        "fit_one_step": normalised_fit(target, yhat),
-        "fit_increment": normalised_fit(target - y_prev, yhat - y_prev),
-        "fit_free_run": normalised_fit(y[lag:], free[lag:]) if finite else float("-inf"),
-        "nsse_one_step": float(np.sum((e / float(model.scaling.y_std)) ** 2) / (2 * e.shape[0])),
-        "rmse_one_step": float(np.sqrt(np.mean(e**2))),
-        "rmse_free_run": float(np.sqrt(np.mean((np.asarray(y[lag:]) - np.asarray(free[lag:])) ** 2))),
-        "frac_outside_ee": float(np.mean(np.abs(corr["r_ee"][1:]) > band)),
-        "frac_outside_ue": float(np.mean(np.abs(corr["r_ue"]) > band)),
-        "y": np.asarray(target),
-        "yhat_one_step": np.asarray(yhat),
-        "y_free_run": np.asarray(free[lag:]),
-        "e": e,
-        **corr,
-    }
-
-
-def excitation_signal(key: PRNGKeyArray, settings: dict, n: int) -> Float[Array, " n"]:
-    """The excitation of an `[identify]` settings dict at the model rate (`n` samples)."""
-    if settings["signal"] == "prbs":
-        return prbs(key, n, settings["amplitude"], settings["hold_min"])
-    return multilevel_steps(key, n, settings["amplitude"], settings["hold_min"], settings["hold_max"])
-
-
 def identify_solver(settings: dict, **overrides) -> Marq:
     """The `Marq` of an `[identify]` settings dict: `max_iter` and `weight_decay` from it, the
     row-by-row Jacobian (NNIOL's residuals are row-separable) and `marq`'s other defaults.
@@ -403,7 +190,8 @@ def run_identification(
     A dict: `model`, `result` (`RestartsResult`), `train`/`val` records, `validation` (see
     `validate`), `data` (the full-rate record), `data_status` and a JSON-ready `summary`.
     """
-    from .nniol import NNIOLStructure, fit_nniol
+    from .nniol import NNIOLStructure
+    from .nniol_fit import fit_nniol
 
     require_x64("run_identification")
     k_exc, k_ref, k_init = jr.split(key, 3)

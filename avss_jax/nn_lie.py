@@ -34,7 +34,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
 from .controllers.fbl import lie_derivatives
-from .lm import Marq, RestartsResult, train_restarts
+from .lm import Marq
+from .lm_run import RestartsResult, train_restarts
 from .params import ParameterError, PlantParams
 from .schema import Poles
 
@@ -234,7 +235,7 @@ def fit_lie_networks(
     n_restarts: int = 1,
     solver: Marq | None = None,
 ) -> tuple[LieNetworks, RestartsResult, RestartsResult]:
-    """Train `F~` and `G~` by `marq` LM (`avss_jax.lm.train_restarts`), each on its own target.
+    """Train `F~` and `G~` by `marq` LM (`avss_jax.lm_run.train_restarts`), each on its own target.
 
     **Arguments:**
 

@@ -3,10 +3,10 @@
 The paper tracks a "desired suspension travel" with "transition points" but never gives it
 (docs/model.md#reference). Our default is a step sequence that brackets the eq (5) bump
 (1.25-1.5 s): 0 -> +2 cm at 0.5 s, -> 0 at 3.5 s, -> -2 cm at 4.5 s. Every step is 2 cm because
-the valve limit makes more infeasible: with the valve held fully open from rest, 10-90 % of a 4 cm travel change
-takes about 0.14 s, of 2 cm 0.08 s, so a 4 cm step cannot meet the 0.1 s rise time. The
-post-bump steps come late because the bump leaves the car bouncing on its tyre (the undamped zero
-dynamics of travel FBL, README); steps at 2.0-3.0 s are measured there too. Rise time, overshoot
+the valve limit makes more infeasible: with the valve held fully open from rest, 10-90 % of a
+4 cm travel change takes about 0.14 s, of 2 cm 0.08 s, so a 4 cm step cannot meet the 0.1 s rise
+time. The post-bump steps come late because the bump leaves the car bouncing on its tyre (the
+undamped zero dynamics of travel FBL, README); steps at 2.0-3.0 s are measured there too. Rise time, overshoot
 and steady-state error are measured on these steps. Exact FBL needs the reference's derivatives
 up to the 4th, eq (41), so state-feedback controllers pass the steps through `Prefilter`.
 """

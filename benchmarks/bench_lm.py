@@ -25,16 +25,12 @@ import jax.random as jr
 import numpy as np
 import scipy.optimize
 
-from avss_jax.identification import IdentifySettings, decimate, excitation_signal, generate_data, split
-from avss_jax.lm import Marq, levenberg_marquardt
-from avss_jax.nniol import (
-    NNIOLModel,
-    NNIOLStructure,
-    Scaling,
-    make_regressors,
-    nniol_filter_spec,
-    nniol_residuals,
-)
+from avss_jax.identification import IdentifySettings
+from avss_jax.identification_data import decimate, excitation_signal, generate_data, split
+from avss_jax.lm import Marq
+from avss_jax.lm_run import levenberg_marquardt
+from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling, make_regressors
+from avss_jax.nniol_fit import nniol_filter_spec, nniol_residuals
 from avss_jax.params import PlantParams
 from avss_jax.reference import StepSequence
 from avss_jax.schema import keys_of

@@ -418,7 +418,7 @@ def _config_groups():
     from avss_jax.identification import IdentifySettings
     from avss_jax.nn_lie import LieIdentifySettings
     from avss_jax.schema import ConfigError, construct, read
-    from avss_jax.tune import ScenarioGrid, TuneConfig, TuneSettings
+    from avss_jax.tune_settings import ScenarioGrid, TuneConfig, TuneSettings
 
     def section(sec):
         return lambda k: lambda v: {sec: {k: v}}

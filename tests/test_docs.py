@@ -50,7 +50,7 @@ def _config_classes():
     from avss_jax.config import CONTROLLERS, REFERENCES, ROADS, SECTIONS
     from avss_jax.identification import IdentifySettings
     from avss_jax.nn_lie import LieIdentifySettings
-    from avss_jax.tune import ScenarioGrid, TuneConfig, TuneSettings
+    from avss_jax.tune_settings import ScenarioGrid, TuneConfig, TuneSettings
 
     classes = [*SECTIONS.values(), *REFERENCES.values(), *ROADS.values(), *CONTROLLERS.values()]
     return [

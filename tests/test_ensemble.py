@@ -18,9 +18,13 @@ from avss_jax.ensemble import evaluate_members, perturb, spread
 from avss_jax.experiment import evaluate_jit
 from avss_jax.params import PlantParams
 from avss_jax.roads import Bump
-from avss_jax.tune import _score, jitter, make_optimizer, make_scenarios
+from avss_jax.tune import make_optimizer
+from avss_jax.tune_scenarios import jitter, make_scenarios
+from avss_jax.tune_validation import _score
 
-SHORT = SHORT_BUMP + """
+SHORT = (
+    SHORT_BUMP
+    + """
 [[controllers]]
 name = "fbl"
 kind = "fbl"
@@ -29,6 +33,7 @@ poles = [-60.0, -60.0, -69.0, -69.0]
 name = "none"
 kind = "none"
 """
+)
 
 
 def test_perturb_moves_every_field_and_state_by_at_most_rel():

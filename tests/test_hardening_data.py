@@ -68,7 +68,6 @@ def test_huge_gain_is_a_nonfinite_failure(tmp_path):
     assert m["open"]["status"] == "ok" and m["open"]["k_fail"] == 200
 
 
-
 def test_unguarded_nnfbl_is_not_reported_ok(tmp_path):
     """The paper's NNFBL (Table 3 model) with its guards off (no floor on |g|, no saturation):
     its input grows until J's sum overflows while the state is still finite. The run is a
@@ -86,6 +85,7 @@ def test_unguarded_nnfbl_is_not_reported_ok(tmp_path):
         m = json.load(f)["nnfbl"]
     assert m["status"] != "ok" and m["meets_requirements"] is False, m
     assert m["J"] is not None and m["k_fail"] < 2000, m
+
 
 def test_nonfinite_from():
     n = 6

@@ -11,6 +11,8 @@ from avss_jax import identification as idf
 from avss_jax.cli import main
 from avss_jax.cli.identify import resolve_identify
 from avss_jax.identification import IdentifySettings
+from avss_jax.identification_data import excitation_signal, generate_data, multilevel_steps, prbs
+from avss_jax.identification_validate import correlations, normalised_fit, validate
 from avss_jax.params import PlantParams
 from avss_jax.schema import keys_of
 
@@ -24,24 +26,24 @@ TINY = {k: key.default for k, key in keys_of(IdentifySettings).items()} | {
 
 
 def test_excitation_seeded_in_range_and_held():
-    a = idf.multilevel_steps(jr.PRNGKey(3), 1000, 4e-4, 5, 20)
-    b = idf.multilevel_steps(jr.PRNGKey(3), 1000, 4e-4, 5, 20)
+    a = multilevel_steps(jr.PRNGKey(3), 1000, 4e-4, 5, 20)
+    b = multilevel_steps(jr.PRNGKey(3), 1000, 4e-4, 5, 20)
     np.testing.assert_array_equal(a, b)
     assert float(jnp.max(jnp.abs(a))) <= 4e-4
     runs = np.diff(np.flatnonzero(np.diff(np.asarray(a)) != 0))
     assert runs.min() >= 5 and runs.max() <= 20
-    p = idf.prbs(jr.PRNGKey(1), 1000, 3e-4, 7)
+    p = prbs(jr.PRNGKey(1), 1000, 3e-4, 7)
     assert set(np.unique(np.asarray(p))) == {-3e-4, 3e-4}
     assert np.all(np.diff(np.flatnonzero(np.diff(np.asarray(p)) != 0)) % 7 == 0)
-    assert not np.array_equal(p, idf.prbs(jr.PRNGKey(2), 1000, 3e-4, 7))
+    assert not np.array_equal(p, prbs(jr.PRNGKey(2), 1000, 3e-4, 7))
 
 
 def test_open_loop_plays_the_sequence_and_closed_loop_holds():
-    e = idf.multilevel_steps(jr.PRNGKey(0), 200, 5e-4, 3, 9)
-    d = idf.generate_data(PLANT, e, mode="open")
+    e = multilevel_steps(jr.PRNGKey(0), 200, 5e-4, 3, 9)
+    d = generate_data(PLANT, e, mode="open")
     np.testing.assert_array_equal(d["u"], e)
     assert int(d["status"]) == 0
-    d = idf.generate_data(PLANT, jnp.repeat(e[:50], 4), mode="closed", hold=4)
+    d = generate_data(PLANT, jnp.repeat(e[:50], 4), mode="closed", hold=4)
     u = np.asarray(d["u"]).reshape(-1, 4)
     np.testing.assert_array_equal(u, u[:, :1].repeat(4, axis=1))
     assert np.max(np.abs(u)) <= PLANT.u_max
@@ -50,14 +52,14 @@ def test_open_loop_plays_the_sequence_and_closed_loop_holds():
 def test_fit_and_correlations():
     rng = np.random.default_rng(0)
     y = rng.standard_normal(2000)
-    assert idf.normalised_fit(y, y) == 1.0
-    assert abs(idf.normalised_fit(y, np.full_like(y, y.mean()))) < 1e-12
-    c = idf.correlations(rng.standard_normal(2000), rng.standard_normal(2000), 20)
+    assert normalised_fit(y, y) == 1.0
+    assert abs(normalised_fit(y, np.full_like(y, y.mean()))) < 1e-12
+    c = correlations(rng.standard_normal(2000), rng.standard_normal(2000), 20)
     assert c["r_ee"][0] == pytest.approx(1.0)
     assert np.mean(np.abs(c["r_ee"][1:]) > c["band"]) < 0.2
     assert c["lags_ue"].shape == c["r_ue"].shape == (41,)
     e = rng.standard_normal(500)
-    c = idf.correlations(e, np.roll(e, 3), 5)  # u(k) = e(k-3)  ->  corr(u(k+3), e(k)) = 1
+    c = correlations(e, np.roll(e, 3), 5)  # u(k) = e(k-3)  ->  corr(u(k+3), e(k)) = 1
     assert c["r_ue"][list(c["lags_ue"]).index(-3)] == pytest.approx(1.0, abs=0.02)
 
 
@@ -129,8 +131,8 @@ def test_shipped_table3_model_one_step_fit_on_fresh_data():
 
     model = load_model("models/table3")
     settings = dict(TINY, n_samples=1500)
-    d = idf.generate_data(PLANT, idf.excitation_signal(jr.PRNGKey(7), settings, 1500))
-    v = idf.validate(model, d["y"], d["u"], 10)
+    d = generate_data(PLANT, excitation_signal(jr.PRNGKey(7), settings, 1500))
+    v = validate(model, d["y"], d["u"], 10)
     assert v["fit_one_step"] >= 0.99  # y barely moves in 1 ms: the weak test
     assert v["fit_increment"] < v["fit_one_step"]
 

@@ -10,22 +10,10 @@ import pytest  # noqa: E402
 import scipy.optimize  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
-from avss_jax.lm import (  # noqa: E402
-    LMResults,
-    Marq,
-    levenberg_marquardt,
-    marq_lambda_update,
-    result_code,
-    train_restarts,
-)
-from avss_jax.nniol import (  # noqa: E402
-    NNIOLModel,
-    NNIOLStructure,
-    Scaling,
-    make_regressors,
-    nniol_filter_spec,
-    nniol_residuals,
-)
+from avss_jax.lm import LMResults, Marq, marq_lambda_update, result_code  # noqa: E402
+from avss_jax.lm_run import levenberg_marquardt, train_restarts  # noqa: E402
+from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling, make_regressors  # noqa: E402
+from avss_jax.nniol_fit import nniol_filter_spec, nniol_residuals  # noqa: E402
 from avss_jax.params import ParameterError  # noqa: E402
 
 NOISE = 1e-5

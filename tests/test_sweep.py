@@ -251,7 +251,7 @@ def test_killed_then_resumed_equals_uninterrupted(ref, tmp_path, capsys):
 
 def test_chunks_of_another_sweep_are_not_trusted(ref, tmp_path):
     cfg = resolve(copy.deepcopy(BASE))
-    from avss_jax.cli.sweep import ChunkStore
+    from avss_jax.cli.sweep_store import ChunkStore
 
     plan = S.plan_sweep(cfg)
     store = ChunkStore(str(ref[1] / "chunks"), plan)
@@ -478,7 +478,7 @@ def test_busy_folder_refused_naming_the_holder(ref, tmp_path, capsys):
         [
             sys.executable,
             "-c",
-            "import sys, time; from avss_jax.cli.sweep import SweepLock; "
+            "import sys, time; from avss_jax.cli.sweep_store import SweepLock; "
             "SweepLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(120)",
             str(out),
         ],
@@ -575,7 +575,7 @@ def test_one_process_flag_and_help(ref, tmp_path, capsys):
     text = " ".join(capsys.readouterr().out.split())
     for s in ("--coordinator HOST:PORT", "--num-processes N", "--process-id I", "srun", "gloo"):
         assert s in text, s
-    from avss_jax.cli.sweep import HEARTBEAT_TIMEOUT_S, INIT_TIMEOUT_S, SHUTDOWN_TIMEOUT_S
+    from avss_jax.cli.sweep_processes import HEARTBEAT_TIMEOUT_S, INIT_TIMEOUT_S, SHUTDOWN_TIMEOUT_S
 
     assert f"heartbeat {HEARTBEAT_TIMEOUT_S} s" in text and f"connect {INIT_TIMEOUT_S} s" in text
     assert f"shutdown {SHUTDOWN_TIMEOUT_S} s" in text

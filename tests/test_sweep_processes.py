@@ -27,7 +27,7 @@ import tomli_w
 from helpers import assert_tables_equal
 
 from avss_jax import cli
-from avss_jax.cli.sweep import HEARTBEAT_TIMEOUT_S
+from avss_jax.cli.sweep_processes import HEARTBEAT_TIMEOUT_S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROW_RTOL = 1e-9  # the bound on J (and every other float column) across process counts

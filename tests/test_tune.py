@@ -20,15 +20,10 @@ from avss_jax.config import build, resolve
 from avss_jax.controllers.fbl import PAPER_POLES
 from avss_jax.poles import PoleParam, char_poly
 from avss_jax.simulate import simulate
-from avss_jax.tune import (
-    Problem,
-    TuneSettings,
-    make_scenarios,
-    objective,
-    rollout,
-    value_and_grad,
-    with_poles,
-)
+from avss_jax.tune_objective import Problem, objective, value_and_grad, with_poles
+from avss_jax.tune_rollout import rollout
+from avss_jax.tune_scenarios import make_scenarios
+from avss_jax.tune_settings import TuneSettings
 
 STRUCTURES = [("pair", "pair"), ("real", "real", "real", "real"), ("real", "pair", "real")]
 
@@ -141,12 +136,15 @@ def _write(tmp_path, text):
     return path
 
 
-SHORT = SHORT_BUMP + """
+SHORT = (
+    SHORT_BUMP
+    + """
 [[controllers]]
 name = "fbl"
 kind = "fbl"
 poles = [-60.0, -60.0, -69.0, -69.0]
 """
+)
 
 
 @pytest.mark.parametrize(

@@ -22,9 +22,13 @@ from avss_jax.config import build, resolve
 from avss_jax.plant import outputs
 from avss_jax.poles import PoleParam
 from avss_jax.simulate import simulate
-from avss_jax.tune import Problem, TuneSettings, make_scenarios, objective, value_and_grad
+from avss_jax.tune_objective import Problem, objective, value_and_grad
+from avss_jax.tune_scenarios import make_scenarios
+from avss_jax.tune_settings import TuneSettings
 
-SHORT = SHORT_BUMP + """
+SHORT = (
+    SHORT_BUMP
+    + """
 [[controllers]]
 name = "passive"
 kind = "passive"
@@ -37,6 +41,7 @@ sky = 0.0285
 name = "fbl"
 kind = "fbl"
 """
+)
 
 
 def _write(tmp_path, text):

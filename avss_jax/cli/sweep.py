@@ -57,14 +57,7 @@ same command resumes from the stored chunks.
 
 from __future__ import annotations
 
-import csv
-import fcntl
-import glob
-import hashlib
-import json
 import os
-import shutil
-import socket
 import sys
 import time
 import traceback
@@ -72,16 +65,16 @@ import traceback
 import numpy as np
 
 from ..schema import esc
-from .common import UserError, add_config_args, out_path, probe_writable, read_config, write_toml
-
-# Passed to `jax.distributed.initialize` (its defaults in jax 0.10.2: 300, 100, 300 s).
-INIT_TIMEOUT_S = 300  # every process must have connected by then (staggered job starts)
-HEARTBEAT_TIMEOUT_S = 30  # a process silent this long is dead; the others are then stopped
-SHUTDOWN_TIMEOUT_S = 60  # the final barrier, reached by all once the last chunk is gathered
-
-LOCK_NAME = ".avss-sweep.lock"
-TMP_NAME = ".avss-sweep-tmp"  # the final outputs are written here, then moved in
-OUTPUTS = ("config.toml", "sweep.csv", "sweep.parquet", "summary.json", "sweep_info.json")
+from .common import UserError, add_config_args, out_path, probe_writable, read_config
+from .sweep_processes import (
+    HEARTBEAT_TIMEOUT_S,
+    INIT_TIMEOUT_S,
+    SHUTDOWN_TIMEOUT_S,
+    distributed_args,
+    start_distributed,
+)
+from .sweep_store import LOCK_NAME, ChunkStore, SweepLock, _log
+from .sweep_tables import write_outputs
 
 
 def add_parser(subparsers):
@@ -129,10 +122,6 @@ def add_parser(subparsers):
     return p
 
 
-def _log(msg):
-    print(f"[avss sweep] {msg}", file=sys.stderr, flush=True)
-
-
 # --------------------------------------------------------------------------------------------
 # The output folder
 
@@ -156,320 +145,9 @@ def check_out(out: str) -> str:
     return path
 
 
-class SweepLock:
-    """One sweep per folder: an exclusive `fcntl.flock` on `DIR/.avss-sweep.lock`, held until
-    `release` (or the process's exit: the kernel drops it, so a killed sweep leaves no stale
-    lock). The file names the holder (`pid PID on HOST since TIME`)."""
-
-    def __init__(self, folder: str, shown: str | None = None):
-        self.folder = folder
-        self.shown = shown or folder
-        self.path = os.path.join(folder, LOCK_NAME)
-        self.fd = None
-
-    def acquire(self) -> SweepLock:
-        try:  # the write probe: root passes os.access, not a read-only mount or /sys
-            os.makedirs(self.folder, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as e:
-            raise UserError(f"{self.shown}: cannot write there ({e.strerror or e})") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.read(fd, 4096).decode(errors="replace").strip() or "another process"
-            os.close(fd)
-            raise UserError(
-                f"{self.shown}: another sweep is writing into this folder ({holder}); "
-                "wait for it or choose another --out"
-            ) from None
-        os.ftruncate(fd, 0)
-        stamp = time.strftime("%Y-%m-%d %H:%M:%S")
-        os.write(fd, f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode())
-        self.fd = fd
-        return self
-
-    def release(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)  # closing drops the flock; the file stays as the folder's mark
-            self.fd = None
-
-
-class ChunkStore:
-    """The completed chunks of one sweep in `DIR/chunks`. File I/O only; the numbers come from
-    `avss_jax.sweep.ChunkRunner`. Used by process 0 alone, under the `SweepLock`."""
-
-    def __init__(self, folder: str, plan):
-        self.folder = folder
-        self.plan = plan
-
-    def path(self, i: int) -> str:
-        return os.path.join(self.folder, f"chunk_{i:05d}.npz")
-
-    def stored_hash(self) -> str | None:
-        """The spec hash in `spec.json`: None if there is none, "" if it is unreadable."""
-        spec = os.path.join(self.folder, "spec.json")
-        if not os.path.exists(spec):
-            return None
-        try:
-            with open(spec) as f:
-                return str(json.load(f)["spec_hash"])
-        except (OSError, ValueError, KeyError, TypeError):
-            return ""
-
-    def prepare(self, fresh: bool, shown: str) -> None:
-        """Refuse a folder of another sweep (unless `fresh`), remove what `fresh` discards and
-        what a killed run left (temporary files), and record this sweep in `spec.json`."""
-        old = self.stored_hash()
-        stale = sorted(glob.glob(os.path.join(self.folder, "chunk_*.npz")))
-        if old is not None and old != self.plan.spec_hash and not fresh:
-            what = "an unreadable chunks/spec.json" if old == "" else f"another sweep ({old[:12]})"
-            raise UserError(
-                f"{shown}: holds {what}, not this one ({self.plan.spec_hash[:12]}: config, "
-                "scenarios, chunk size or JAX version differ); use --fresh to discard it, or "
-                "another --out"
-            )
-        out = os.path.dirname(self.folder)
-        if fresh:
-            if stale:
-                _log(f"discarding {len(stale)} stored chunks (--fresh)")
-            for p in stale:
-                os.remove(p)
-            for name in OUTPUTS:
-                if os.path.exists(os.path.join(out, name)):
-                    os.remove(os.path.join(out, name))
-            shutil.rmtree(os.path.join(out, "figures"), ignore_errors=True)
-        for p in glob.glob(os.path.join(self.folder, "*.tmp")):  # a killed `save`
-            os.remove(p)
-        shutil.rmtree(os.path.join(out, TMP_NAME), ignore_errors=True)  # a killed final write
-        os.makedirs(self.folder, exist_ok=True)
-        meta = {
-            "spec_hash": self.plan.spec_hash,
-            "n_scenarios": self.plan.n_scenarios,
-            "n_chunks": self.plan.n_chunks,
-            "chunk_size": self.plan.chunk_size,
-            "keys": list(self.plan.keys),
-            "controllers": list(self.plan.controllers),
-        }
-        _atomic_write(os.path.join(self.folder, "spec.json"), json.dumps(meta, indent=2).encode())
-
-    def load(self, i: int):
-        """Chunk `i`'s host results if stored and trustworthy, else None (with the reason)."""
-        path = self.path(i)
-        if not os.path.exists(path):
-            return None, None
-        values = self.plan.chunk(i)
-        m = values.shape[0]
-        try:
-            with open(path, "rb") as f, np.load(f, allow_pickle=False) as npz:
-                z = {k: npz[k] for k in npz.files}
-                if CHECKSUM not in z:
-                    return None, "no checksum"
-                if str(z[CHECKSUM]) != checksum(z):
-                    return None, "checksum mismatch: its contents changed after it was written"
-                if str(z["spec_hash"]) != self.plan.spec_hash or int(z["index"]) != i:
-                    return None, "another sweep"
-                if not np.array_equal(z["values"], values):
-                    return None, "different scenarios"
-                names = [str(n) for n in z["metric_names"]]
-                out = {}
-                for c in self.plan.controllers:
-                    out[c] = {}
-                    for k in names:
-                        a = z[f"{c}.{k}"]
-                        if a.shape != (m,):
-                            return None, f"{c}.{k} has shape {a.shape}, expected ({m},)"
-                        out[c][k] = a
-                return out, None
-        except Exception as e:  # a truncated or corrupt file is recomputed, never trusted
-            return None, f"unreadable ({type(e).__name__})"
-
-    def save(self, i: int, values: np.ndarray, host: dict) -> None:
-        names = list(next(iter(host.values())))
-        arrays = {
-            "spec_hash": np.array(self.plan.spec_hash),
-            "index": np.array(i),
-            "values": np.asarray(values),
-            "metric_names": np.array(names),
-        }
-        for c, ms in host.items():
-            for k, a in ms.items():
-                arrays[f"{c}.{k}"] = np.asarray(a)
-        arrays[CHECKSUM] = np.array(checksum(arrays))
-        path = self.path(i)
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-
-
-CHECKSUM = "checksum"  # the array of a chunk file that holds `checksum` of the others
-
-
-def checksum(arrays: dict) -> str:
-    """SHA-256 (hex) of a chunk's arrays but `CHECKSUM`: each name, dtype, shape and bytes, in
-    name order (the order in which `np.savez` stores them does not matter)."""
-    h = hashlib.sha256()
-    for name in sorted(k for k in arrays if k != CHECKSUM):
-        a = np.ascontiguousarray(arrays[name])
-        h.update(json.dumps([name, a.dtype.str, list(a.shape)]).encode() + b"\0")
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-def _atomic_write(path: str, data: bytes) -> None:
-    tmp = f"{path}.{os.getpid()}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
-def _cell(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
-
-
-def write_csv(path: str, cols: dict, block: int = 4096) -> None:
-    """The table as CSV, `block` rows at a time: converting every column to a Python list at once
-    held ~7 million Python numbers for a 100k-scenario sweep, the peak of its memory."""
-    names = list(cols)
-    n = len(cols[names[0]]) if names else 0
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(names)
-        for start in range(0, n, block):
-            lists = [cols[k][start : start + block].tolist() for k in names]
-            w.writerows([_cell(v) for v in row] for row in zip(*lists))
-
-
-def write_parquet(path: str, cols: dict) -> None:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    pq.write_table(pa.table({n: np.asarray(v) for n, v in cols.items()}), path)
-
-
-def write_outputs(out: str, cfg, plan, cols, summary, info, figures: bool) -> None:
-    """The final files, written into `DIR/.avss-sweep-tmp/` and then moved in (`os.replace`
-    per file; `figures/` replaced as a whole), so a kill leaves the old files or the new ones.
-    Not `cli.AtomicDir`: that replaces the whole folder, and this one keeps its chunks."""
-    tmp = os.path.join(out, TMP_NAME)
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
-    write_toml(os.path.join(tmp, "config.toml"), cfg)
-    write_csv(os.path.join(tmp, "sweep.csv"), cols)
-    write_parquet(os.path.join(tmp, "sweep.parquet"), cols)
-    with open(os.path.join(tmp, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
-    with open(os.path.join(tmp, "sweep_info.json"), "w") as f:
-        json.dump(info, f, indent=2)
-    if figures:
-        from .plotting_sweep import write_sweep_figures
-
-        write_sweep_figures(os.path.join(tmp, "figures"), plan, cols)
-    for name in OUTPUTS:
-        os.replace(os.path.join(tmp, name), os.path.join(out, name))
-    if figures:
-        old = os.path.join(out, "figures")
-        if os.path.lexists(old):
-            os.rename(old, os.path.join(tmp, "figures-old"))
-        os.rename(os.path.join(tmp, "figures"), old)
-    shutil.rmtree(tmp, ignore_errors=True)
-
-
 def _fmt_s(s: float) -> str:
     s = max(0.0, s)
     return f"{s:.0f}s" if s < 60 else f"{int(s // 60)}m{int(s % 60):02d}s"
-
-
-# --------------------------------------------------------------------------------------------
-# Several processes
-
-
-def _launcher_processes() -> int | None:
-    """The process count a launcher that JAX detects announces (SLURM's `srun`, Open MPI's
-    `mpirun`), or None. The variables are those JAX's own cluster detection reads. A batch
-    script run outside `srun` may announce the job's task count: the missing processes then never
-    connect and the sweep stops after `INIT_TIMEOUT_S` (use `srun`, or `--num-processes 1`)."""
-    env = os.environ
-    slurm = ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID")
-    if all(k in env for k in slurm):
-        return _env_int("SLURM_NTASKS")
-    if "OMPI_MCA_orte_hnp_uri" in env and "OMPI_COMM_WORLD_SIZE" in env:
-        return _env_int("OMPI_COMM_WORLD_SIZE")
-    return None
-
-
-def _env_int(name: str) -> int | None:
-    try:
-        return int(os.environ[name])
-    except ValueError:
-        return None
-
-
-def distributed_args(args) -> dict | None:
-    """The `jax.distributed.initialize` arguments that `--coordinator/--num-processes/
-    --process-id` (or a detected launcher) ask for; None for one process. Raises `UserError`."""
-    coord, n, pid = args.coordinator, args.num_processes, args.process_id
-    if coord is None and n is None and pid is None:
-        launched = _launcher_processes()
-        return {} if launched is not None and launched > 1 else None
-    if n is not None and n < 1:
-        raise UserError(f"--num-processes: must be >= 1, got {n}")
-    if n == 1 and coord is None and pid in (None, 0):
-        return None
-    if coord is not None:
-        host, sep, port = coord.rpartition(":")
-        if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-            raise UserError(f"--coordinator: expected HOST:PORT (a port 1-65535), got {coord!r}")
-    if pid is not None and pid < 0:
-        raise UserError(f"--process-id: must be >= 0, got {pid}")
-    if n is not None and pid is not None and pid >= n:
-        raise UserError(f"--process-id: must be < --num-processes ({n}), got {pid}")
-    given = {"--coordinator": coord or os.environ.get("JAX_COORDINATOR_ADDRESS"), "--num-processes": n}
-    given["--process-id"] = pid
-    missing = [flag for flag, v in given.items() if v is None]
-    if missing and _launcher_processes() is None:
-        raise UserError(f"{', '.join(missing)}: required with the others (no SLURM/MPI launcher detected)")
-    return {"coordinator_address": coord, "num_processes": n, "process_id": pid}
-
-
-def start_distributed(kw: dict) -> None:
-    """Join the other processes: `jax.distributed.initialize(**kw)` with the stated timeouts
-    (and gloo for CPU gathers). Must run before JAX's backend starts in this process, which
-    nothing before it does in the command (`import avss_jax` starts none; `run` calls this
-    before it reads the config, whose scenario is made of arrays). Raises `UserError` for a
-    backend already started (`cli.main([...])` called from Python after a JAX computation) or
-    arguments that `jax.distributed.initialize` refuses."""
-    import jax
-
-    from .. import _runtime
-
-    if jax.distributed.is_initialized():
-        return
-    if _runtime.jax_running():
-        raise UserError(
-            "several processes: jax.distributed must start before JAX's backend, and JAX already "
-            "runs in this Python process (run `avss sweep ...` as a command, or call cli.main before "
-            "any JAX computation)"
-        )
-    # jax 0.10.2 defaults to gloo already; older releases had none (CPU processes could not
-    # gather), so it is set explicitly. It affects only the CPU backend.
-    if not os.environ.get("JAX_CPU_COLLECTIVES_IMPLEMENTATION"):
-        jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    try:
-        jax.distributed.initialize(
-            **kw,
-            initialization_timeout=INIT_TIMEOUT_S,
-            heartbeat_timeout_seconds=HEARTBEAT_TIMEOUT_S,
-            shutdown_timeout_seconds=SHUTDOWN_TIMEOUT_S,
-        )
-    except (ValueError, TypeError) as e:
-        raise UserError("jax.distributed.initialize: " + str(e).splitlines()[0]) from None
 
 
 def _first_line(e: BaseException) -> str:

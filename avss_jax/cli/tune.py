@@ -45,7 +45,7 @@ from .common import AtomicDir, add_config_args, metrics_to_json, read_config, wr
 def resolve_tune(cfg: dict) -> dict:
     """Validate `cfg["tune"]` strictly and fill in defaults: the keys of `TuneConfig` and of
     `TuneSettings` (one table). Raises `ConfigError` naming `tune.<key>`."""
-    from ..tune import TuneConfig, TuneSettings
+    from ..tune_settings import TuneConfig, TuneSettings
 
     raw = cfg.get("tune", {})
     if not isinstance(raw, dict):
@@ -118,7 +118,11 @@ def prepare(cfg: dict, scen) -> dict:
     jittered `problem` and the unjittered `base`, the `validation` and `hold`-out sets, `theta0`
     and the optimiser (shared with `experiments.tune_vs_random` and the tests)."""
     from ..poles import PoleParam
-    from ..tune import Problem, TuneSettings, Validation, jitter, make_optimizer, make_scenarios
+    from ..tune import make_optimizer
+    from ..tune_objective import Problem
+    from ..tune_scenarios import jitter, make_scenarios
+    from ..tune_settings import TuneSettings
+    from ..tune_validation import Validation
 
     t = resolve_tune(cfg)
     ctrl = scen.controllers[t["controller"]]
@@ -163,7 +167,8 @@ def prepare(cfg: dict, scen) -> dict:
 def run(args) -> int:
     import jax.numpy as jnp
 
-    from ..tune import evaluate_set, trajectory, tune, validate
+    from ..tune import tune
+    from ..tune_validation import evaluate_set, trajectory, validate
     from .plotting import control_figure, loss_figure, travel_figure
 
     cfg, scen = read_config(args.config, args.set, scenario=True)
