@@ -32,13 +32,9 @@ handlers before the heavy imports (`avss_jax/_entry.py`). `from avss_jax import 
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 from typing import TYPE_CHECKING
 
-# Public name -> the module that defines it (relative to this package). A module's own name
-# maps to itself: `avss_jax.tune` is the module whose `tune` function runs the tuner, and
-# `avss_jax.sweep` the package of `plan_sweep` and `ChunkRunner`.
+# Public name -> the module that defines it (relative to this package).
 _EXPORTS = {
     # configs
     "load_config": None,  # defined below
@@ -47,28 +43,28 @@ _EXPORTS = {
     "resolve_build": ".config",
     "Scenario": ".config",
     # plant and signals
-    "PlantParams": ".params",
-    "StepSequence": ".reference",
-    "Prefilter": ".reference",
-    "AbstractRoad": ".roads",
-    "Flat": ".roads",
-    "Bump": ".roads",
-    "Step": ".roads",
-    "Sine": ".roads",
-    "ISO8608": ".roads",
-    "ISO8608Road": ".roads",
+    "PlantParams": ".model.params",
+    "StepSequence": ".model.reference",
+    "Prefilter": ".model.reference",
+    "AbstractRoad": ".model.roads",
+    "Flat": ".model.roads",
+    "Bump": ".model.roads",
+    "Step": ".model.roads",
+    "Sine": ".model.roads",
+    "ISO8608": ".model.roads",
+    "ISO8608Road": ".model.roads",
     # simulation and metrics
-    "Simulator": ".simulate",
-    "Solution": ".simulate",
-    "Status": ".simulate",
-    "simulate": ".simulate",
-    "simulate_jit": ".simulate",
-    "evaluate": ".experiment",
-    "evaluate_jit": ".experiment",
-    "MetricSettings": ".metrics",
-    "compute_metrics": ".metrics",
-    "loop_metrics": ".batch_loop",
-    "batch_metrics": ".batch_loop",
+    "Simulator": ".sim.simulate",
+    "Solution": ".sim.simulate",
+    "Status": ".sim.simulate",
+    "simulate": ".sim.simulate",
+    "simulate_jit": ".sim.simulate",
+    "evaluate": ".sim.experiment",
+    "evaluate_jit": ".sim.experiment",
+    "MetricSettings": ".sim.metrics",
+    "compute_metrics": ".sim.metrics",
+    "loop_metrics": ".sim.batch_loop",
+    "batch_metrics": ".sim.batch_loop",
     # controllers
     "AbstractController": ".controllers",
     "Measurement": ".controllers",
@@ -83,15 +79,25 @@ _EXPORTS = {
     "NNFBLContinuous": ".controllers.nnfbl_continuous",
     "NPC": ".controllers.npc",
     # ensembles, sweeps, tuning, identification
-    "EnsembleSettings": ".ensemble",
-    "perturb": ".ensemble",
-    "evaluate_members": ".ensemble",
-    "plan_sweep": ".sweep",
-    "ChunkRunner": ".sweep",
-    "TuneSettings": ".tune_settings",
-    "run_identification": ".identification",
+    "EnsembleSettings": ".sim.ensemble",
+    "perturb": ".sim.ensemble",
+    "evaluate_members": ".sim.ensemble",
+    "plan_sweep": ".studies.sweep",
+    "ChunkRunner": ".studies.sweep",
+    "TuneSettings": ".studies.tune_settings",
+    "run_identification": ".studies.identification",
 }
-_MODULES = ("plant", "ensemble", "sweep", "tune", "identification", "config", "controllers")
+# Modules by their public name: `avss_jax.tune` is `avss_jax.studies.tune`, the module whose
+# `tune` function runs the tuner, and `avss_jax.sweep` the package of `plan_sweep` and `ChunkRunner`.
+_MODULES = {
+    "plant": ".model.plant",
+    "ensemble": ".sim.ensemble",
+    "sweep": ".studies.sweep",
+    "tune": ".studies.tune",
+    "identification": ".studies.identification",
+    "config": ".config",
+    "controllers": ".controllers",
+}
 
 __all__ = sorted([*_EXPORTS, *_MODULES])
 
@@ -119,7 +125,7 @@ def load_config(path: str, sets: list[str] | None = None):
 
 def __getattr__(name: str):
     if name in _MODULES:
-        return importlib.import_module(f".{name}", __name__)
+        return importlib.import_module(_MODULES[name], __name__)
     where = _EXPORTS.get(name)
     if where is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -132,39 +138,9 @@ def __dir__():
     return sorted(set(globals()) | set(__all__))
 
 
-def _function_over_module(name: str) -> property:
-    """`avss_jax.<name>` as the function `<name>` of the module `avss_jax.<name>`, which the
-    import system would otherwise bind there once that module loads (a lazy name never wins
-    over a bound attribute)."""
-
-    def get(self):
-        return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
-
-    def ignore(self, value):  # the import system binding the submodule: the function keeps the name
-        pass
-
-    return property(get, ignore)
-
-
-class _Package(types.ModuleType):
-    """This package's module type: `simulate` names the function, not its module."""
-
-    simulate = _function_over_module("simulate")
-
-
-sys.modules[__name__].__class__ = _Package
-
-
 if TYPE_CHECKING:  # the same names, for type checkers and editors
     from . import config as config
     from . import controllers as controllers
-    from . import ensemble as ensemble
-    from . import identification as identification
-    from . import plant as plant
-    from . import sweep as sweep
-    from . import tune as tune
-    from .batch_loop import batch_metrics as batch_metrics
-    from .batch_loop import loop_metrics as loop_metrics
     from .config import Scenario as Scenario
     from .config import build as build
     from .config import resolve as resolve
@@ -181,29 +157,36 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .controllers.npc import NPC as NPC
     from .controllers.pid import PID as PID
     from .controllers.relay import Relay as Relay
-    from .ensemble import EnsembleSettings as EnsembleSettings
-    from .ensemble import evaluate_members as evaluate_members
-    from .ensemble import perturb as perturb
-    from .experiment import evaluate as evaluate
-    from .experiment import evaluate_jit as evaluate_jit
-    from .identification import run_identification as run_identification
-    from .metrics import MetricSettings as MetricSettings
-    from .metrics import compute_metrics as compute_metrics
-    from .params import PlantParams as PlantParams
-    from .reference import Prefilter as Prefilter
-    from .reference import StepSequence as StepSequence
-    from .roads import ISO8608 as ISO8608
-    from .roads import AbstractRoad as AbstractRoad
-    from .roads import Bump as Bump
-    from .roads import Flat as Flat
-    from .roads import ISO8608Road as ISO8608Road
-    from .roads import Sine as Sine
-    from .roads import Step as Step
-    from .simulate import Simulator as Simulator
-    from .simulate import Solution as Solution
-    from .simulate import Status as Status
-    from .simulate import simulate as simulate
-    from .simulate import simulate_jit as simulate_jit
-    from .sweep import ChunkRunner as ChunkRunner
-    from .sweep import plan_sweep as plan_sweep
-    from .tune_settings import TuneSettings as TuneSettings
+    from .model import plant as plant
+    from .model.params import PlantParams as PlantParams
+    from .model.reference import Prefilter as Prefilter
+    from .model.reference import StepSequence as StepSequence
+    from .model.roads import ISO8608 as ISO8608
+    from .model.roads import AbstractRoad as AbstractRoad
+    from .model.roads import Bump as Bump
+    from .model.roads import Flat as Flat
+    from .model.roads import ISO8608Road as ISO8608Road
+    from .model.roads import Sine as Sine
+    from .model.roads import Step as Step
+    from .sim import ensemble as ensemble
+    from .sim.batch_loop import batch_metrics as batch_metrics
+    from .sim.batch_loop import loop_metrics as loop_metrics
+    from .sim.ensemble import EnsembleSettings as EnsembleSettings
+    from .sim.ensemble import evaluate_members as evaluate_members
+    from .sim.ensemble import perturb as perturb
+    from .sim.experiment import evaluate as evaluate
+    from .sim.experiment import evaluate_jit as evaluate_jit
+    from .sim.metrics import MetricSettings as MetricSettings
+    from .sim.metrics import compute_metrics as compute_metrics
+    from .sim.simulate import Simulator as Simulator
+    from .sim.simulate import Solution as Solution
+    from .sim.simulate import Status as Status
+    from .sim.simulate import simulate as simulate
+    from .sim.simulate import simulate_jit as simulate_jit
+    from .studies import identification as identification
+    from .studies import sweep as sweep
+    from .studies import tune as tune
+    from .studies.identification import run_identification as run_identification
+    from .studies.sweep import ChunkRunner as ChunkRunner
+    from .studies.sweep import plan_sweep as plan_sweep
+    from .studies.tune_settings import TuneSettings as TuneSettings

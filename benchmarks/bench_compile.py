@@ -34,7 +34,7 @@ def _retraces() -> dict:
     import jax
 
     import avss_jax as av
-    from avss_jax.poles import to_arrays
+    from avss_jax.model.poles import to_arrays
 
     from .bench_trajectory import scenario
 

@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     import avss_jax as av
-    from avss_jax.batch_loop import batch_axes, batch_metrics
+    from avss_jax.sim.batch_loop import batch_axes, batch_metrics
 
     from .bench_trajectory import scenario
 

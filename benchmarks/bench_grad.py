@@ -4,9 +4,10 @@
 
 Measured in one process, next to its baseline:
 
-- **forward**: the smooth objective of `avss_jax.tune` (one closed-loop run plus the metrics),
+- **forward**: the smooth objective of `avss_jax.studies.tune` (one closed-loop run plus the metrics),
   jitted, for one trajectory;
-- **gradient**: `avss_jax.tune_objective.value_and_grad` in its default forward mode (`jacfwd`, one tangent
+- **gradient**: `avss_jax.studies.tune_objective.value_and_grad` in its default forward mode
+  (`jacfwd`, one tangent
   per pole parameter, 4 here), same scenario; reported as a multiple of the forward time;
 - **memory**: XLA's own accounting (`jit(...).lower(...).compile().memory_analysis()`:
   temporaries + outputs + arguments) of both, for one trajectory and for a batch of 256
@@ -34,9 +35,9 @@ from . import peak_rss_mb, target, timed
 
 def _problem(t_final: float, n: int = 1):
     from avss_jax.config import build, resolve
-    from avss_jax.poles import PoleParam
-    from avss_jax.tune_objective import Problem
-    from avss_jax.tune_scenarios import make_scenarios
+    from avss_jax.model.poles import PoleParam
+    from avss_jax.studies.tune_objective import Problem
+    from avss_jax.studies.tune_scenarios import make_scenarios
 
     sc = build(resolve({"sim": {"t_final": t_final}, "controllers": [{"name": "fbl", "kind": "fbl"}]}))
     param = PoleParam(("pair", "pair"))
@@ -65,8 +66,8 @@ def _memory(compiled) -> dict:
 
 
 def run(quick: bool = True, reverse: bool = False) -> dict:
-    from avss_jax.tune_objective import objective, value_and_grad
-    from avss_jax.tune_settings import TuneSettings
+    from avss_jax.studies.tune_objective import objective, value_and_grad
+    from avss_jax.studies.tune_settings import TuneSettings
 
     t_final = 1.0 if quick else 5.0
     modes = ["forward"] + (["reverse"] if reverse else [])

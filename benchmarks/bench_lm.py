@@ -1,8 +1,8 @@
-"""LM training on plant data: marq (avss_jax.lm, jitted) vs scipy least_squares(method="lm").
+"""LM training on plant data: marq (avss_jax.nn.lm, jitted) vs scipy least_squares(method="lm").
 
 Workload: Table 3 networks (n_af = n_bf = 2, n_ag = n_bg = 1, 5/3 tanh units), 5000 samples at
 Ts = 1 ms from `configs/identify.toml`'s closed-loop data, 500 LM iterations, one seeded
-initialisation shared by both. marq (`avss_jax.lm.Marq`) runs with the row-by-row Jacobian
+initialisation shared by both. marq (`avss_jax.nn.lm.Marq`) runs with the row-by-row Jacobian
 (`Marq(jacobian="rows")`, what `avss identify` uses) and, for comparison, with `jax.jacfwd`; SciPy
 gets the same residual function and the same row Jacobian (jitted) through host callbacks and up
 to 8 function evaluations per marq iteration. Reports wall time (median after compilation) and
@@ -25,15 +25,15 @@ import jax.random as jr
 import numpy as np
 import scipy.optimize
 
-from avss_jax.identification import IdentifySettings
-from avss_jax.identification_data import decimate, excitation_signal, generate_data, split
-from avss_jax.lm import Marq
-from avss_jax.lm_run import levenberg_marquardt
-from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling, make_regressors
-from avss_jax.nniol_fit import nniol_filter_spec, nniol_residuals
-from avss_jax.params import PlantParams
-from avss_jax.reference import StepSequence
-from avss_jax.schema import keys_of
+from avss_jax.model.params import PlantParams
+from avss_jax.model.reference import StepSequence
+from avss_jax.model.schema import keys_of
+from avss_jax.nn.lm import Marq
+from avss_jax.nn.lm_run import levenberg_marquardt
+from avss_jax.nn.nniol import NNIOLModel, NNIOLStructure, Scaling, make_regressors
+from avss_jax.nn.nniol_fit import nniol_filter_spec, nniol_residuals
+from avss_jax.studies.identification import IdentifySettings
+from avss_jax.studies.identification_data import decimate, excitation_signal, generate_data, split
 
 from . import target, timed
 

@@ -44,7 +44,7 @@ import numpy as np
 import equinox as eqx, jax, jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import avss_jax as av
-from avss_jax.batch_loop import loop_metrics
+from avss_jax.sim.batch_loop import loop_metrics
 from benchmarks import numba_peer as N
 from benchmarks.bench_trajectory import mass_J, mass_batch, scenario
 

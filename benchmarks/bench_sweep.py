@@ -1,4 +1,4 @@
-"""Sweep throughput: scenario-controller runs per second through `avss_jax.sweep` at
+"""Sweep throughput: scenario-controller runs per second through `avss_jax.studies.sweep` at
 chunk (batch) sizes 1 .. 16384, on 1 vs 2 host devices, and the peak memory and wall time of a
 100k-scenario `avss sweep`.
 

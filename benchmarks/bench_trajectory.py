@@ -31,11 +31,11 @@ import numpy as np
 from jaxtyping import Array, Float
 
 import avss_jax as av
-from avss_jax.batch_loop import batch_axes, batch_metrics
 from avss_jax.controllers import AbstractController
 from avss_jax.controllers.fbl import FBL, lie_derivatives
 from avss_jax.controllers.pid import PID
-from avss_jax.poles import to_arrays
+from avss_jax.model.poles import to_arrays
+from avss_jax.sim.batch_loop import batch_axes, batch_metrics
 
 from . import target, timed
 

@@ -1,10 +1,10 @@
 """The expert's alternative: the same closed loop hand-written with Numba.
 
-The loop of `avss_jax.simulate` with its defaults, written the way someone who knows Numba would:
+The loop of `avss_jax.sim.simulate` with its defaults, written the way someone who knows Numba would:
 six scalar locals for the state, RK4 with one step per 1 ms sample on the exact plant (eps = 0),
 the controller at the sample instant with zero-order hold, the statuses and the freeze after a
 failure, and J of eq (17) accumulated on the fly (no trajectory stored). The arithmetic follows
-`avss_jax.plant.vector_field` and `simulate._advance` operation by operation (the same order of
+`avss_jax.model.plant.vector_field` and `simulate._advance` operation by operation (the same order of
 additions and products, `dt = (t + h) - t`, `1/6`, `1/3` as constants), so J agrees with the JAX
 run to rounding, amplified by the loop (checked in `bench_numba`).
 
@@ -87,7 +87,7 @@ def _bump(t, road):
 
 @njit(inline="always")
 def _vf(t, x1, x2, x3, x4, x5, x6, u, P, road):
-    """`avss_jax.plant.vector_field`, exact plant, term by term."""
+    """`avss_jax.model.plant.vector_field`, exact plant, term by term."""
     d = x2 - x1
     v = x4 - x3
     spring = P[KS_LIN] * d + P[KS_NL] * (d * (d * d))

@@ -9,7 +9,7 @@ For each setting, avss_jax's default (XLA's CPU code capped at SSE4.2, `_runtime
 benchmark's 5 s loop, every parameter traced) with XLA's LLVM IR dumped, and reports:
 
 - **traj/s**, interleaved, of `batch_metrics`, of the same program with each `jnp.sqrt` of
-  `avss_jax.plant` replaced by a multiply-add (not the physics: what the loop would give if its
+  `avss_jax.model.plant` replaced by a multiply-add (not the physics: what the loop would give if its
   square roots cost nothing, so an upper bound on any faster `sqrt`), and of the Numba `prange`
   peer (`numba_peer.Peer`);
 - **how XLA emitted the loop's kernels**: how many by its tiled emitter (the dumped module is

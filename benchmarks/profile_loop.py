@@ -5,7 +5,7 @@
 Runs the workload-b closed loop (`bench_trajectory.scenario`, J per sprung mass) for a batch of
 `B` on a 0.5 s horizon under `jax.profiler.trace`, then prints the XLA kernels (thunks) by total
 time: the `while` is the whole loop, the fusions inside it are the per-step kernels. With `batch`,
-the loop is `avss_jax.batch_loop.batch_metrics` (component-major state, J in the carry) instead of
+the loop is `avss_jax.sim.batch_loop.batch_metrics` (component-major state, J in the carry) instead of
 `vmap(simulate)`. Every parameter is a traced argument, as in a sweep. A loop small enough for
 XLA's small-loop call (`avss_jax._runtime.configure_loops`: one trajectory, a batch of up to a
 few hundred) shows as one `call`; add

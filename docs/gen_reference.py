@@ -5,7 +5,7 @@
 
 - `cli.md` from the `avss` argument parser (`avss_jax.cli.make_parser`);
 - `config.md` from the config schema: every key of every section and kind is a field of the
-  config class that reads it (`avss_jax.schema.keys_of`), with its type and default from the
+  config class that reads it (`avss_jax.model.schema.keys_of`), with its type and default from the
   field; its bound is what the class's validation answers to out-of-range probe values (the
   messages a user would see); its meaning is written below in `MEANINGS`, and a key without one
   is an error, so a new field cannot reach the docs undocumented;
@@ -262,7 +262,7 @@ MEANINGS: dict[str, dict[str, str]] = {
     },
 }
 
-# `[sweep]` is read by `avss_jax.sweep.spec.parse_spec`, not by a config class: its keys are
+# `[sweep]` is read by `avss_jax.studies.sweep.spec.parse_spec`, not by a config class: its keys are
 # listed here and checked against the parser's own list (`_SPEC_KEYS`).
 SWEEP_KEYS = {  # key: (type, default, bound, meaning)
     "mode": (
@@ -350,7 +350,7 @@ def _clean(message: str, prefix: str, probe) -> str | None:
 
 
 def _bound(make, prefix: str, kind, resolve) -> str:
-    from avss_jax.schema import ConfigError
+    from avss_jax.model.schema import ConfigError
 
     found: list[str] = []
     for probe in PROBES.get(kind, []):
@@ -364,9 +364,9 @@ def _bound(make, prefix: str, kind, resolve) -> str:
 
 
 def _sweepable(cls, where: str, field: str, kind) -> bool:
-    """Whether `avss sweep` takes the key (`avss_jax.sweep.spec._check_key`'s rules); `where` is
+    """Whether `avss sweep` takes the key (`avss_jax.studies.sweep.spec._check_key`'s rules); `where` is
     the section, or `controllers.KIND`."""
-    from avss_jax.sweep.spec import _NOT_SWEEPABLE, SWEEPABLE_SECTIONS
+    from avss_jax.studies.sweep.spec import _NOT_SWEEPABLE, SWEEPABLE_SECTIONS
 
     section = where.split(".")[0]
     if section not in SWEEPABLE_SECTIONS or kind is not float or f"{where}.{field}" in _NOT_SWEEPABLE:
@@ -386,7 +386,7 @@ def _default(cls, key) -> str:
 
 
 def _table(cls, rows, where: str, bounds: dict[str, str], sweep_col: str) -> list[str]:
-    from avss_jax.schema import keys_of
+    from avss_jax.model.schema import keys_of
 
     out = [
         f"| key | type | default | bound | {sweep_col}meaning |",
@@ -415,10 +415,10 @@ def _config_groups():
     from avss_jax.cli.identify import resolve_identify
     from avss_jax.cli.identify_lie import resolve_lie
     from avss_jax.config import CONTROLLERS, REFERENCES, ROADS, SECTIONS, resolve_build
-    from avss_jax.identification import IdentifySettings
-    from avss_jax.nn_lie import LieIdentifySettings
-    from avss_jax.schema import ConfigError, construct, read
-    from avss_jax.tune_settings import ScenarioGrid, TuneConfig, TuneSettings
+    from avss_jax.model.schema import ConfigError, construct, read
+    from avss_jax.nn.nn_lie import LieIdentifySettings
+    from avss_jax.studies.identification import IdentifySettings
+    from avss_jax.studies.tune_settings import ScenarioGrid, TuneConfig, TuneSettings
 
     def section(sec):
         return lambda k: lambda v: {sec: {k: v}}
@@ -560,12 +560,12 @@ def _config_groups():
 
 SECTION_TEXT = {
     "plant": "The true plant, Table 1 of the paper plus the valve, smoothing and bypass fields "
-    "(`avss_jax.params.PlantParams`). `[model]` takes the same keys, every one optional: it overrides, "
+    "(`avss_jax.model.params.PlantParams`). `[model]` takes the same keys, every one optional: it overrides, "
     "key by key, the controllers' design model, which is otherwise `[plant]` with the smoothing of "
     "`PlantParams.smoothed()` (set `model.ms` to study a mismatched model).",
-    "sim": "The closed-loop run (`avss_jax.simulate.Simulator`).",
-    "metrics": "J's normalisers and the paper's requirements (`avss_jax.metrics.MetricSettings`).",
-    "ensemble": "Perturbation ensembles (`avss_jax.ensemble.EnsembleSettings`; `avss run --ensemble N`).",
+    "sim": "The closed-loop run (`avss_jax.sim.simulate.Simulator`).",
+    "metrics": "J's normalisers and the paper's requirements (`avss_jax.sim.metrics.MetricSettings`).",
+    "ensemble": "Perturbation ensembles (`avss_jax.sim.ensemble.EnsembleSettings`; `avss run --ensemble N`).",
     "reference": 'The desired travel; `kind = "steps"` is the only kind (and the default).',
     "road": "The road profile; `kind` picks the class (default `bump`).",
     "controllers": "One table per controller: `name` (an identifier, unique, it names the output files) and "
@@ -576,8 +576,8 @@ SECTION_TEXT = {
 
 
 def config_page() -> str:
-    from avss_jax.schema import keys_of
-    from avss_jax.sweep.spec import _SPEC_KEYS
+    from avss_jax.model.schema import keys_of
+    from avss_jax.studies.sweep.spec import _SPEC_KEYS
 
     if set(SWEEP_KEYS) != set(_SPEC_KEYS):
         raise KeyError(f"[sweep] keys: documented {sorted(SWEEP_KEYS)}, parsed {sorted(_SPEC_KEYS)}")
@@ -587,7 +587,8 @@ def config_page() -> str:
         "# Config reference",
         "",
         "Every key that a config file (TOML) or `--set SECTION.KEY=VALUE` can set. A table is read",
-        "into a config class, an `eqx.Module` whose fields are the table's keys (`avss_jax/schema.py`):",
+        "into a config class, an `eqx.Module` whose fields are the table's keys",
+        "(`avss_jax/model/schema.py`):",
         "the type and default below are the field's, and the bound is what the class's validation",
         "refuses, in the words of the one-line message `avss` prints (exit code 2, before any work). An",
         "unknown key is refused the same way. `controllers.NAME.KEY` addresses a controller. *sweep*:",
@@ -621,7 +622,8 @@ def config_page() -> str:
     lines += [
         "## `[sweep]`",
         "",
-        "Read by `avss sweep` only (`avss_jax.sweep.spec.parse_spec`); `avss run` checks that it is a",
+        "Read by `avss sweep` only (`avss_jax.studies.sweep.spec.parse_spec`); `avss run` checks that it",
+        "is a",
         "table. Swept keys are named like `--set` keys (`plant.ms`, `road.V`,",
         "`controllers.NAME.g_floor`) and must be marked *sweep* above.",
         "",

@@ -1,5 +1,5 @@
 """Bode magnitudes of the sampled closed loop from road height to body acceleration, travel and
-tyre load, from `avss_jax.transmissibility` (autodiff linearisation at rest, exact
+tyre load, from `avss_jax.sim.transmissibility` (autodiff linearisation at rest, exact
 zero-order hold):
 
     python -m experiments.bode OUT [--config configs/sweep_road_class.toml] [--set k=v ...]
@@ -9,7 +9,7 @@ controller of the config whose sampled loop is stable at small signal; the body-
 figure also shows the Wk-weighted response, dashed) and `OUT/bode.npz` (the complex responses).
 
 The linearisation needs the smooth plant (the exact `sqrt|v|` damper has no slope at rest; see
-the module docstring of `avss_jax.transmissibility`), so the plant is run with
+the module docstring of `avss_jax.sim.transmissibility`), so the plant is run with
 `PlantParams.smoothed()`'s scales unless `--set plant.eps_v=...` says otherwise; the design
 model follows the plant where the config does not pin it. A controller whose sampled loop has an
 eigenvalue on or outside the unit circle (PID limit-cycles on the valve rail; FBL of travel leaves
@@ -28,9 +28,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from avss_jax.cli import read_config  # noqa: E402
-from avss_jax.comfort import wk_response  # noqa: E402
 from avss_jax.config import build  # noqa: E402
-from avss_jax.transmissibility import OUTPUTS, transmissibility  # noqa: E402
+from avss_jax.model.comfort import wk_response  # noqa: E402
+from avss_jax.sim.transmissibility import OUTPUTS, transmissibility  # noqa: E402
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SMOOTH = ("plant.eps_v=1e-3", "plant.eps_x6=1e-6", "plant.eps_p=1e3")  # PlantParams.smoothed()

@@ -11,8 +11,8 @@ import numpy as np
 
 from avss_jax.cli import read_config
 from avss_jax.config import build
-from avss_jax.experiment import evaluate_jit
-from avss_jax.metrics import ratios_to_passive
+from avss_jax.sim.experiment import evaluate_jit
+from avss_jax.sim.metrics import ratios_to_passive
 
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIGS = (("bump (eq 5)", "configs/comfort.toml"), ("ISO 8608 C, 20 m/s", "configs/comfort_iso.toml"))

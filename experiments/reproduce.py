@@ -153,8 +153,8 @@ def section_model(out: str, results: dict) -> str:
     import jax
     import jax.numpy as jnp
 
-    from avss_jax.params import PlantParams
-    from avss_jax.plant import drift, linearise
+    from avss_jax.model.params import PlantParams
+    from avss_jax.model.plant import drift, linearise
 
     p = PlantParams(bs_nl=0.0, bs_sym=0.0)  # the linear spring and damper (plant.linearise)
 
@@ -206,8 +206,8 @@ def section_zeros(out: str, results: dict) -> str:
 
     from scipy.signal import cont2discrete, ss2zpk
 
-    from avss_jax.params import PlantParams
-    from avss_jax.plant import linearise
+    from avss_jax.model.params import PlantParams
+    from avss_jax.model.plant import linearise
 
     p = PlantParams(bs_nl=0.0, bs_sym=0.0)
     A = np.asarray(linearise(p))
@@ -294,7 +294,7 @@ def _valve_open_rows(results: dict) -> list[str]:
 
 def section_zn(out: str, results: dict) -> str:
     from avss_jax.config import build
-    from avss_jax.ziegler_nichols import relay_experiment, zn_gains
+    from avss_jax.studies.ziegler_nichols import relay_experiment, zn_gains
 
     scen = build(cli.read_config(os.path.join(CONFIGS, "paper.toml"), ["ensemble.n=0"]))
     Ku, Pu = relay_experiment(scen.plant, d=1e-4, Ts=scen.sim.Ts)
@@ -407,7 +407,7 @@ def section_tail(out: str, results: dict) -> str:
     import jax.numpy as jnp
 
     from avss_jax.config import build
-    from avss_jax.ensemble import evaluate_members, perturb, spread
+    from avss_jax.sim.ensemble import evaluate_members, perturb, spread
 
     sets = ["ensemble.n=0"]
     tuned = (results.get("tune_nominal") or {}).get("after")
@@ -431,8 +431,8 @@ def section_tail(out: str, results: dict) -> str:
             f"| {name} | {e['n_meet']} | {_g(r['min'])}-{_g(r['max'])} | {_g(o['median'])}, {_g(o['max'])} |"
         )
     results["tail"] = tail
-    from avss_jax.experiment import evaluate_jit
-    from avss_jax.plant import travel
+    from avss_jax.model.plant import travel
+    from avss_jax.sim.experiment import evaluate_jit
 
     chaos = {}
     ms = float(cli.read_config(os.path.join(CONFIGS, "paper.toml"), sets)["plant"]["ms"])
@@ -545,7 +545,7 @@ def _replay_at(config: str, n_sub: int, name: str | None = None) -> float:
     """`replay_error` of one controller of `configs/CONFIG` (its first if `name` is None) at
     `sim.n_sub` = `n_sub`."""
     from avss_jax.config import build
-    from avss_jax.experiment import evaluate_jit
+    from avss_jax.sim.experiment import evaluate_jit
 
     cfg = cli.read_config(os.path.join(CONFIGS, config), [f"sim.n_sub={n_sub}"])
     if name is not None:
@@ -678,7 +678,7 @@ def section_nncontrol(out: str, results: dict) -> str:
     import jax.numpy as jnp
 
     from avss_jax.config import build
-    from avss_jax.ensemble import evaluate_members, perturb, spread
+    from avss_jax.sim.ensemble import evaluate_members, perturb, spread
 
     m = _paper_metrics(out, results)
     scen = build(cli.read_config(os.path.join(CONFIGS, "paper.toml"), ["ensemble.n=0"]))

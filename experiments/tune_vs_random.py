@@ -32,8 +32,8 @@ def run(config: str = DEFAULT_CONFIG, seeds: int = 5, log=None) -> dict:
 
     from avss_jax.cli.common import read_config
     from avss_jax.cli.tune import prepare
-    from avss_jax.tune import tune
-    from avss_jax.tune_validation import validate
+    from avss_jax.studies.tune import tune
+    from avss_jax.studies.tune_validation import validate
 
     prep = prepare(*read_config(config, [], scenario=True))
     t, settings = prep["t"], prep["settings"]

@@ -11,7 +11,7 @@ import sys
 
 from avss_jax.cli import UserError, read_config
 from avss_jax.config import ConfigError, build
-from avss_jax.ziegler_nichols import relay_experiment, zn_gains
+from avss_jax.studies.ziegler_nichols import relay_experiment, zn_gains
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,4 @@
-"""`avss_jax.batch_loop`: the online-metrics loop equals simulate + compute_metrics."""
+"""`avss_jax.sim.batch_loop`: the online-metrics loop equals simulate + compute_metrics."""
 
 import dataclasses
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import avss_jax as av
-from avss_jax.batch_loop import FULL_KEYS, batch_axes, batch_metrics, loop_metrics
-from avss_jax.poles import to_arrays
+from avss_jax.model.poles import to_arrays
+from avss_jax.sim.batch_loop import FULL_KEYS, batch_axes, batch_metrics, loop_metrics
 
 SIM = av.Simulator(t_final=2.0)  # the bump (1.25-1.5 s) and the first step (0.5 s) inside
 REF = av.StepSequence()

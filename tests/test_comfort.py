@@ -8,10 +8,10 @@ from helpers import TABLE1
 from scipy.integrate import solve_ivp
 
 from avss_jax import cli
-from avss_jax.comfort import weighted_rms, wk_analog, wk_filter, wk_response, wk_sos
 from avss_jax.config import ConfigError, build, resolve
-from avss_jax.experiment import evaluate_jit
-from avss_jax.metrics import ratios_to_passive
+from avss_jax.model.comfort import weighted_rms, wk_analog, wk_filter, wk_response, wk_sos
+from avss_jax.sim.experiment import evaluate_jit
+from avss_jax.sim.metrics import ratios_to_passive
 
 # ISO 2631-1:1997, Table 3 ("Principal frequency weightings in one-third octaves"), column Wk,
 # weighting factor x 1000, one-third-octave bands 0.5-80 Hz (band numbers -3 .. 19; the exact

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from avss_jax.config import build, resolve
-from avss_jax.transmissibility import OUTPUTS, sine_response, transmissibility
+from avss_jax.sim.transmissibility import OUTPUTS, sine_response, transmissibility
 
 POLES = [-60.0, -60.0, -69.0, -69.0]
 SMOOTH = {"eps_v": 1e-3, "eps_x6": 1e-6, "eps_p": 1e3}  # PlantParams.smoothed()

@@ -11,10 +11,10 @@ import avss_jax as av
 from avss_jax.controllers import Measurement
 from avss_jax.controllers.fbl import FBL, lie_derivatives, relative_degree
 from avss_jax.controllers.pid import PID
-from avss_jax.metrics import MetricSettings, compute_metrics, performance_index, step_metrics
-from avss_jax.plant import travel, vector_field
-from avss_jax.poles import to_arrays
-from avss_jax.reference import Prefilter, char_poly
+from avss_jax.model.plant import travel, vector_field
+from avss_jax.model.poles import to_arrays
+from avss_jax.model.reference import Prefilter, char_poly
+from avss_jax.sim.metrics import MetricSettings, compute_metrics, performance_index, step_metrics
 
 
 def _pid_response(pid, e, Ts):
@@ -112,7 +112,7 @@ def _nested_jvp_lie(x, model, out, w=0.0):
     """The oracle: `[Lf^k out]` (k <= 4) and `Lg Lf^3 out` by nested `jax.jvp` of the drift
     (eqs (20)-(23) as written), for the closed forms of `lie_derivatives` and
     `sky_lie_derivatives`."""
-    from avss_jax.plant import drift, input_vector
+    from avss_jax.model.plant import drift, input_vector
 
     bump = jnp.zeros(6).at[3].set(model.kt * w / model.mu)
 
@@ -310,7 +310,7 @@ def test_compute_metrics_keys_and_comfort_values():
 
 
 def test_ziegler_nichols_relay_experiment():
-    from avss_jax.ziegler_nichols import relay_experiment, zn_gains
+    from avss_jax.studies.ziegler_nichols import relay_experiment, zn_gains
 
     Ku1, Pu1 = relay_experiment(av.PlantParams(), d=5e-5)
     Ku2, Pu2 = relay_experiment(av.PlantParams(), d=2e-4)
@@ -326,7 +326,7 @@ def test_ziegler_nichols_relay_experiment():
 
 def test_every_metric_on_a_hand_built_trajectory():
     """compute_metrics on a Solution built by hand, every value computed on paper."""
-    from avss_jax.simulate import Solution
+    from avss_jax.sim.simulate import Solution
 
     p = av.PlantParams()
     n, Ts = 10, 0.1

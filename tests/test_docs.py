@@ -48,9 +48,9 @@ def test_generated_reference_pages_equal_a_fresh_generation():
 def _config_classes():
     """`{class: heading prefix}` for every table that a config's schema reads."""
     from avss_jax.config import CONTROLLERS, REFERENCES, ROADS, SECTIONS
-    from avss_jax.identification import IdentifySettings
-    from avss_jax.nn_lie import LieIdentifySettings
-    from avss_jax.tune_settings import ScenarioGrid, TuneConfig, TuneSettings
+    from avss_jax.nn.nn_lie import LieIdentifySettings
+    from avss_jax.studies.identification import IdentifySettings
+    from avss_jax.studies.tune_settings import ScenarioGrid, TuneConfig, TuneSettings
 
     classes = [*SECTIONS.values(), *REFERENCES.values(), *ROADS.values(), *CONTROLLERS.values()]
     return [
@@ -69,8 +69,8 @@ def _tables_by_class(text: str) -> dict[str, str]:
 
 
 def test_every_key_the_schema_accepts_is_in_the_config_reference():
-    from avss_jax.schema import keys_of
-    from avss_jax.sweep.spec import _SPEC_KEYS
+    from avss_jax.model.schema import keys_of
+    from avss_jax.studies.sweep.spec import _SPEC_KEYS
 
     text = _read(os.path.join(DOCS, "reference", "config.md"))
     tables = _tables_by_class(text)

@@ -14,13 +14,13 @@ from helpers import SHORT_BUMP
 
 from avss_jax import cli
 from avss_jax.config import build, resolve
-from avss_jax.ensemble import evaluate_members, perturb, spread
-from avss_jax.experiment import evaluate_jit
-from avss_jax.params import PlantParams
-from avss_jax.roads import Bump
-from avss_jax.tune import make_optimizer
-from avss_jax.tune_scenarios import jitter, make_scenarios
-from avss_jax.tune_validation import _score
+from avss_jax.model.params import PlantParams
+from avss_jax.model.roads import Bump
+from avss_jax.sim.ensemble import evaluate_members, perturb, spread
+from avss_jax.sim.experiment import evaluate_jit
+from avss_jax.studies.tune import make_optimizer
+from avss_jax.studies.tune_scenarios import jitter, make_scenarios
+from avss_jax.studies.tune_validation import _score
 
 SHORT = (
     SHORT_BUMP

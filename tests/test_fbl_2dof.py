@@ -15,7 +15,7 @@ import pytest
 from avss_jax import config as C
 from avss_jax.cli.common import read_config
 from avss_jax.controllers.fbl_sky import SkyFBL
-from avss_jax.experiment import evaluate
+from avss_jax.sim.experiment import evaluate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -83,7 +83,7 @@ def test_two_dof_without_reference_motion_is_the_sky_law(paper):
         model=c.model, poles_re=c.poles_re, poles_im=c.poles_im, prefilter=c.prefilter, sky=c.sky
     )
     two_dof = eqx.tree_at(lambda k: k.sky_ref, c, 0.0)
-    from avss_jax.reference import StepSequence
+    from avss_jax.model.reference import StepSequence
 
     flat_ref = StepSequence(times=(0.5,), levels=(0.0,))
     a = evaluate(paper.plant, paper.road, one_dof, flat_ref, paper.sim, paper.metrics)[0]

@@ -17,7 +17,7 @@ import pytest
 
 import avss_jax as av
 from avss_jax import cli
-from avss_jax.metrics import MetricSettings, compute_metrics
+from avss_jax.sim.metrics import MetricSettings, compute_metrics
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OPEN = os.path.join(REPO, "configs", "open_loop.toml")
@@ -344,7 +344,7 @@ def test_nonfinite_run_gets_figures_and_partial_metrics(capsys, tmp_path):
 
 
 def _solution(y, u, y_ref, status, k_fail, Ts=0.1):
-    from avss_jax.simulate import Solution
+    from avss_jax.sim.simulate import Solution
 
     n = y.shape[0]
     x = jnp.zeros((n, 6)).at[:, 1].set(y)

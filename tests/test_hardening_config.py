@@ -258,7 +258,7 @@ def test_out_that_cannot_be_replaced_is_refused_before_the_work(tmp_path):
 
 def test_out_with_a_newline_is_reported_on_one_line(tmp_path):
     """A run into a folder whose name holds a newline works, and its report names the folder on
-    one line, escaped (`avss_jax.schema.esc`), as every message does."""
+    one line, escaped (`avss_jax.model.schema.esc`), as every message does."""
     cfg = _write(tmp_path / "cfg" / "c.toml", TINY)
     out = tmp_path / "my\nresults"
     r = _avss("run", cfg, "--out", str(out))

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from avss_jax import cli
-from avss_jax.metrics import nonfinite_from
+from avss_jax.sim.metrics import nonfinite_from
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -259,8 +259,8 @@ def test_bad_lie_sidecars(capsys, tmp_path, edit, needles):
 
 
 def test_shipped_models_carry_a_matching_hash():
-    from avss_jax.model_io import model_sha256, read_model
-    from avss_jax.model_io_lie import load_lie
+    from avss_jax.nn.model_io import model_sha256, read_model
+    from avss_jax.nn.model_io_lie import load_lie
 
     for name in ("table3", "rich", "npc10", "lie"):
         with open(os.path.join(MODELS, name, "model.json")) as f:
@@ -273,8 +273,8 @@ def test_saved_model_round_trips_with_its_hash(tmp_path):
     """`save_model` writes `model_sha256`; a file written before it existed (none) still loads."""
     import jax.random as jr
 
-    from avss_jax.model_io import model_sha256, read_model, save_model
-    from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling
+    from avss_jax.nn.model_io import model_sha256, read_model, save_model
+    from avss_jax.nn.nniol import NNIOLModel, NNIOLStructure, Scaling
 
     model = NNIOLModel.init(NNIOLStructure(), Scaling(0.0, 1.0, 0.0, 1.0), key=jr.PRNGKey(0))
     _, json_path = save_model(tmp_path / "m", model, config={"identify": {"delay": 1}})

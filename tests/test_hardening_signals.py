@@ -1,7 +1,7 @@
 """Signals sent to the `avss` command at any moment of its start-up, while it imports JAX (before
 `cli.main` runs), and during its work: every run exits 130 (SIGINT) or 143 (SIGTERM) with one
 line on stderr, no traceback and no "Exception ignored", and an earlier output folder is left
-as it was. The first signal decides; later ones are ignored (avss_jax/_entry.py)."""
+as it was. The first signal decides; later ones are ignored (avss_jax/_signals.py)."""
 
 import os
 import shutil
@@ -15,7 +15,7 @@ from helpers import file_tree
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OPEN = os.path.join(REPO, "configs", "open_loop.toml")
-ENTRY = os.path.join(REPO, "avss_jax", "_entry.py")
+ENTRY = os.path.join(REPO, "avss_jax", "_signals.py")
 # the console script itself: `shutil.which` may find a wrapper (a pyenv shim is a bash script)
 AVSS = os.path.join(os.path.dirname(sys.executable), "avss")
 if not os.path.isfile(AVSS):

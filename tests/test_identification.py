@@ -7,14 +7,14 @@ import jax.random as jr
 import numpy as np
 import pytest
 
-from avss_jax import identification as idf
 from avss_jax.cli import main
 from avss_jax.cli.identify import resolve_identify
-from avss_jax.identification import IdentifySettings
-from avss_jax.identification_data import excitation_signal, generate_data, multilevel_steps, prbs
-from avss_jax.identification_validate import correlations, normalised_fit, validate
-from avss_jax.params import PlantParams
-from avss_jax.schema import keys_of
+from avss_jax.model.params import PlantParams
+from avss_jax.model.schema import keys_of
+from avss_jax.studies import identification as idf
+from avss_jax.studies.identification import IdentifySettings
+from avss_jax.studies.identification_data import excitation_signal, generate_data, multilevel_steps, prbs
+from avss_jax.studies.identification_validate import correlations, normalised_fit, validate
 
 PLANT = PlantParams(Kv=1.0, u_max=1e-3, x6_max=1e-3)
 TINY = {k: key.default for k, key in keys_of(IdentifySettings).items()} | {
@@ -127,7 +127,7 @@ def test_cli_identify_writes_model_and_figures(tmp_path, capsys):
 
 
 def test_shipped_table3_model_one_step_fit_on_fresh_data():
-    from avss_jax.model_io import load_model
+    from avss_jax.nn.model_io import load_model
 
     model = load_model("models/table3")
     settings = dict(TINY, n_samples=1500)
@@ -142,7 +142,7 @@ def test_identify_solver_from_the_section():
     defaults); `Excited` is a controller in `avss_jax.controllers`."""
     from avss_jax.controllers import AbstractController
     from avss_jax.controllers.excited import Excited
-    from avss_jax.lm import Marq
+    from avss_jax.nn.lm import Marq
 
     solver = idf.identify_solver(dict(TINY, weight_decay=1e-4), callback_every=3)
     assert (solver.max_iter, solver.jacobian, solver.callback_every) == (15, "rows", 3)

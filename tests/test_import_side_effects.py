@@ -31,7 +31,7 @@ out = {
     "x64": bool(jax.config.jax_enable_x64),
     "backend": xla_bridge.backends_are_initialized(),
     "handlers_same": all(signal.getsignal(s) == h for s, h in handlers.items()),
-    "simulate_is_function": callable(av.simulate) and av.simulate.__module__ == "avss_jax.simulate",
+    "simulate_is_function": callable(av.simulate) and av.simulate.__module__ == "avss_jax.sim.simulate",
 }
 """
 

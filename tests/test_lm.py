@@ -10,11 +10,11 @@ import pytest  # noqa: E402
 import scipy.optimize  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
-from avss_jax.lm import LMResults, Marq, marq_lambda_update, result_code  # noqa: E402
-from avss_jax.lm_run import levenberg_marquardt, train_restarts  # noqa: E402
-from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling, make_regressors  # noqa: E402
-from avss_jax.nniol_fit import nniol_filter_spec, nniol_residuals  # noqa: E402
-from avss_jax.params import ParameterError  # noqa: E402
+from avss_jax.model.params import ParameterError  # noqa: E402
+from avss_jax.nn.lm import LMResults, Marq, marq_lambda_update, result_code  # noqa: E402
+from avss_jax.nn.lm_run import levenberg_marquardt, train_restarts  # noqa: E402
+from avss_jax.nn.nniol import NNIOLModel, NNIOLStructure, Scaling, make_regressors  # noqa: E402
+from avss_jax.nn.nniol_fit import nniol_filter_spec, nniol_residuals  # noqa: E402
 
 NOISE = 1e-5
 

@@ -8,8 +8,8 @@ import jax.random as jr  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from avss_jax.model_io import ModelFileError, hash_arrays, load_model, save_model  # noqa: E402
-from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling  # noqa: E402
+from avss_jax.nn.model_io import ModelFileError, hash_arrays, load_model, save_model  # noqa: E402
+from avss_jax.nn.nniol import NNIOLModel, NNIOLStructure, Scaling  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -14,10 +14,11 @@ from helpers import tree_close_scaled
 
 from avss_jax.cli import main
 from avss_jax.config import build, resolve
-from avss_jax.model_io_lie import ModelFileError, load_lie, save_lie
-from avss_jax.nn_lie import fit_report, lie_targets
-from avss_jax.reference import StepSequence
-from avss_jax.simulate import Simulator, simulate
+from avss_jax.model.reference import StepSequence
+from avss_jax.nn.model_io_lie import ModelFileError, load_lie, save_lie
+from avss_jax.nn.nn_lie import fit_report
+from avss_jax.sim.simulate import Simulator, simulate
+from avss_jax.studies.lie_data import lie_targets
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODEL = os.path.join(ROOT, "models", "lie")
@@ -34,7 +35,7 @@ def test_fit_against_autodiff_lie_derivatives(scen):
     a = 9 cm): the relative fits are those recorded at training (models/lie/model.json), stated
     here as measured: Lf^4 h is not fitted (1 - NRMSE < 0: the damper's sqrt|v| spikes dominate
     its variance, README), Lg Lf^3 h to 1 - NRMSE ~ 0.7 with a median relative error of ~5 %."""
-    from avss_jax.nn_lie import closed_loop_states
+    from avss_jax.studies.lie_data import closed_loop_states
 
     nets = load_lie(MODEL)
     import dataclasses

@@ -11,9 +11,9 @@ from avss_jax.cli import main
 from avss_jax.config import ConfigError, resolve
 from avss_jax.controllers import Measurement
 from avss_jax.controllers.nnfbl import NNFBL, am_coefficients
-from avss_jax.model_io import save_model
-from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling
-from avss_jax.params import PlantParams
+from avss_jax.model.params import PlantParams
+from avss_jax.nn.model_io import save_model
+from avss_jax.nn.nniol import NNIOLModel, NNIOLStructure, Scaling
 
 PLANT = PlantParams(Kv=1.0, u_max=1e-3, x6_max=1e-3)
 
@@ -142,7 +142,7 @@ def test_shipped_models_run_reproducibly():
     import tomllib
 
     from avss_jax.config import absolutize_paths, build
-    from avss_jax.simulate import simulate_jit
+    from avss_jax.sim.simulate import simulate_jit
 
     with open("configs/paper.toml", "rb") as f:
         raw = absolutize_paths(tomllib.load(f), os.path.abspath("configs"))  # as avss run does

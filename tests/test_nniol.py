@@ -8,8 +8,8 @@ import jax.random as jr  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from avss_jax.nniol import NNIOLModel, NNIOLStructure, Scaling, make_regressors  # noqa: E402
-from avss_jax.nniol_fit import fit_nniol, nniol_filter_spec, nniol_residuals  # noqa: E402
+from avss_jax.nn.nniol import NNIOLModel, NNIOLStructure, Scaling, make_regressors  # noqa: E402
+from avss_jax.nn.nniol_fit import fit_nniol, nniol_filter_spec, nniol_residuals  # noqa: E402
 
 STRUCTURES = [
     NNIOLStructure(),  # Table 3
@@ -145,8 +145,8 @@ def test_fit_nniol_takes_the_solver():
     """`fit_nniol(..., solver=Marq(...))` runs that solver from the seeded initialisations:
     the iterates of `levenberg_marquardt` on the best restart's start (to rounding: the restarts
     are vmapped), with the scaling frozen."""
-    from avss_jax.lm import Marq
-    from avss_jax.lm_run import levenberg_marquardt
+    from avss_jax.nn.lm import Marq
+    from avss_jax.nn.lm_run import levenberg_marquardt
 
     s = NNIOLStructure()
     y, u = _records(300)

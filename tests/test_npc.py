@@ -16,9 +16,9 @@ from avss_jax.cli import main
 from avss_jax.config import ConfigError, build, resolve
 from avss_jax.controllers import Measurement
 from avss_jax.controllers.npc import one_step
-from avss_jax.params import PlantParams
-from avss_jax.reference import StepSequence
-from avss_jax.simulate import Simulator, simulate
+from avss_jax.model.params import PlantParams
+from avss_jax.model.reference import StepSequence
+from avss_jax.sim.simulate import Simulator, simulate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODEL = os.path.join(ROOT, "models", "rich")
@@ -166,8 +166,8 @@ def test_paper_config_npc_meets_in_every_member():
     import tomllib
 
     from avss_jax.config import absolutize_paths
-    from avss_jax.ensemble import evaluate_members, perturb
-    from avss_jax.experiment import evaluate_jit
+    from avss_jax.sim.ensemble import evaluate_members, perturb
+    from avss_jax.sim.experiment import evaluate_jit
 
     path = os.path.join(ROOT, "configs", "paper.toml")
     with open(path, "rb") as f:

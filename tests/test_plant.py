@@ -11,7 +11,7 @@ import pytest
 from helpers import ORACLE_TRAVEL_ATOL, scipy_open_loop
 
 import avss_jax as av
-from avss_jax.plant import drift, linearise, signed_sqrt, smooth_abs, smooth_sign
+from avss_jax.model.plant import drift, linearise, signed_sqrt, smooth_abs, smooth_sign
 
 
 @pytest.mark.parametrize(
@@ -143,7 +143,7 @@ def test_vectorisable_roots_keep_the_bits_of_the_plain_form(monkeypatch):
     `rsqrt` call in their loops; evaluated and differentiated (forward, reverse, second
     order, inside the plant's vector field) they give the bits of the plain `v / sqrt(sqrt(.))`
     and `1 / sqrt(.)` they replace (each helper's `.plain`, which the monkeypatch swaps back in)."""
-    import avss_jax.plant as P
+    import avss_jax.model.plant as P
 
     rng = np.random.default_rng(0)
     v = jnp.asarray(np.concatenate([rng.normal(0, 1, 500) * 10.0 ** rng.integers(-8, 7, 500), [0.0, -0.0]]))

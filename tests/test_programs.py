@@ -18,7 +18,7 @@ from avss_jax import cli
 from avss_jax.cli.common import read_config
 from avss_jax.cli.figure_workers import MIN_AXES, FigureWorkers
 from avss_jax.cli.programs import Programs
-from avss_jax.experiment import evaluate, evaluate_jit
+from avss_jax.sim.experiment import evaluate, evaluate_jit
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 AVSS = shutil.which("avss") or os.path.join(os.path.dirname(sys.executable), "avss")

@@ -17,8 +17,8 @@ import pytest
 import tomli_w
 
 from avss_jax import cli
-from avss_jax import sweep as S
-from avss_jax.roads import ISO8608, ISO8608_CLASSES, iso8608_class_of
+from avss_jax.model.roads import ISO8608, ISO8608_CLASSES, iso8608_class_of
+from avss_jax.studies import sweep as S
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG = os.path.join(ROOT, "configs", "sweep_road_class.toml")

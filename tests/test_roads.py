@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from avss_jax.config import build_road, resolve
-from avss_jax.roads import ISO8608, ISO8608_CLASSES, N0
+from avss_jax.model.roads import ISO8608, ISO8608_CLASSES, N0
 
 N_MIN, N_MAX = 0.011, 2.83
 

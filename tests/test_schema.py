@@ -11,9 +11,10 @@ import equinox as eqx
 import pytest
 from jaxtyping import Array, Float
 
-from avss_jax import cli, config, schema
-from avss_jax.params import PlantParams, _f, check_nonnegative
-from avss_jax.sweep import plan_sweep
+from avss_jax import cli, config
+from avss_jax.model import schema
+from avss_jax.model.params import PlantParams, _f, check_nonnegative
+from avss_jax.studies.sweep import plan_sweep
 
 
 class PlantPlus(PlantParams):
@@ -75,7 +76,7 @@ def test_a_new_module_field_is_sweepable(plus, tmp_path):
 
 def test_schema_types_come_from_annotations():
     from avss_jax.controllers.fbl import FBLConfig
-    from avss_jax.simulate import Simulator
+    from avss_jax.sim.simulate import Simulator
 
     keys = schema.keys_of(Simulator)
     assert "max_steps" not in keys  # metadata config=False: not user input

@@ -1,5 +1,5 @@
 """Property-based: every key of every config section and kind (the schema the Modules define,
-`avss_jax.schema`), given a value of any TOML type (integers huge and small, floats with inf and
+`avss_jax.model.schema`), given a value of any TOML type (integers huge and small, floats with inf and
 nan, strings with control characters, booleans, dates and times, lists, nested lists, inline
 tables, deep nesting), either builds or raises a `ConfigError` whose message is one line and
 names the key. Never another exception. In-process `resolve_build`, bounded and derandomised."""
@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from avss_jax.config import CONTROLLERS, REFERENCES, ROADS, SECTIONS, resolve_build
-from avss_jax.schema import ConfigError, keys_of
+from avss_jax.model.schema import ConfigError, keys_of
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the NN controllers need a model file to build at all; the key under test replaces it

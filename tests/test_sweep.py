@@ -2,7 +2,7 @@
 `avss run --set`, 2-device sharding, resumability, divergence flags, user errors, shipped configs.
 
 Short horizons (0.3 s) keep this file quick; every test shares the compiled chunk programs
-(`avss_jax.sweep` caches them per structure).
+(`avss_jax.studies.sweep` caches them per structure).
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ import tomli_w
 from helpers import assert_tables_equal
 
 from avss_jax import cli
-from avss_jax import sweep as S
 from avss_jax.config import build, resolve
-from avss_jax.experiment import evaluate_jit
-from avss_jax.simulate import STATUS_NAMES
-from avss_jax.sweep.plan import _partition
+from avss_jax.sim.experiment import evaluate_jit
+from avss_jax.sim.simulate import STATUS_NAMES
+from avss_jax.studies import sweep as S
+from avss_jax.studies.sweep.plan import _partition
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ROW_RTOL = 1e-9  # the issue's bound: a sweep row equals the single run within 1e-9 relative

@@ -12,7 +12,7 @@ from helpers import FD_RTOL, tree_close_scaled
 import avss_jax as av
 from avss_jax.controllers.fbl import FBL
 from avss_jax.controllers.pid import PID
-from avss_jax.poles import to_arrays
+from avss_jax.model.poles import to_arrays
 
 SIM = av.Simulator()
 REF = av.StepSequence()

@@ -18,12 +18,12 @@ from helpers import FD_GRAD_RTOL, SHORT_BUMP
 from avss_jax import cli
 from avss_jax.config import build, resolve
 from avss_jax.controllers.fbl import PAPER_POLES
-from avss_jax.poles import PoleParam, char_poly
-from avss_jax.simulate import simulate
-from avss_jax.tune_objective import Problem, objective, value_and_grad, with_poles
-from avss_jax.tune_rollout import rollout
-from avss_jax.tune_scenarios import make_scenarios
-from avss_jax.tune_settings import TuneSettings
+from avss_jax.model.poles import PoleParam, char_poly
+from avss_jax.sim.simulate import simulate
+from avss_jax.studies.tune_objective import Problem, objective, value_and_grad, with_poles
+from avss_jax.studies.tune_rollout import rollout
+from avss_jax.studies.tune_scenarios import make_scenarios
+from avss_jax.studies.tune_settings import TuneSettings
 
 STRUCTURES = [("pair", "pair"), ("real", "real", "real", "real"), ("real", "pair", "real")]
 

@@ -15,7 +15,7 @@ import pytest
 
 from avss_jax.cli.common import read_config
 from avss_jax.cli.tune import prepare
-from avss_jax.tune_objective import objective, value_and_grad
+from avss_jax.studies.tune_objective import objective, value_and_grad
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

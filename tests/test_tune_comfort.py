@@ -17,14 +17,14 @@ import pytest
 from helpers import FD_GRAD_RTOL, SHORT_BUMP
 
 from avss_jax import cli
-from avss_jax.comfort import weighted_rms
 from avss_jax.config import build, resolve
-from avss_jax.plant import outputs
-from avss_jax.poles import PoleParam
-from avss_jax.simulate import simulate
-from avss_jax.tune_objective import Problem, objective, value_and_grad
-from avss_jax.tune_scenarios import make_scenarios
-from avss_jax.tune_settings import TuneSettings
+from avss_jax.model.comfort import weighted_rms
+from avss_jax.model.plant import outputs
+from avss_jax.model.poles import PoleParam
+from avss_jax.sim.simulate import simulate
+from avss_jax.studies.tune_objective import Problem, objective, value_and_grad
+from avss_jax.studies.tune_scenarios import make_scenarios
+from avss_jax.studies.tune_settings import TuneSettings
 
 SHORT = (
     SHORT_BUMP

@@ -2,10 +2,10 @@
 
 Every user error (bad config, missing or corrupt file, unusable `--out`, bad arguments) is one
 line on stderr and exit code 2, with no traceback and no output folder left behind (keys and
-paths in it have their control characters escaped, `avss_jax.schema.esc`). SIGINT exits
+paths in it have their control characters escaped, `avss_jax.model.schema.esc`). SIGINT exits
 130 ("avss: interrupted"), SIGTERM and SIGHUP 128 + the signal number ("avss: terminated"), and
 the temporary folder is removed; the first signal decides, later ones are ignored. The command's
-handlers are installed before JAX is imported and never raise (avss_jax/_entry.py).
+handlers are installed before JAX is imported and never raise (avss_jax/_signals.py).
 
 Importing this package imports the standard library only (`__getattr__` loads the rest on first
 use): `python -m avss_jax.cli` imports it before its entry point installs the signal handlers.
@@ -30,7 +30,7 @@ import sys
 import tempfile as tempfile  # noqa: F401  (the tests patch cli.tempfile.mkdtemp)
 import threading
 
-from .. import _entry
+from .. import _signals
 
 # The subcommands, one module each: `add_parser(subparsers)` and `run(args) -> int` (raising
 # `UserError`/`ConfigError` for the user's mistakes). Imported by `make_parser`, not here:
@@ -146,13 +146,13 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
-    from ..schema import ConfigError, esc
+    from ..model.schema import ConfigError, esc
     from .common import Terminated, UserError, check_out
 
     handlers = {}
-    # The `avss` command's own handlers (avss_jax/_entry.py) end the process on a signal without
+    # The `avss` command's own handlers (avss_jax/_signals.py) end the process on a signal without
     # raising; `main([...])` called from Python raises `KeyboardInterrupt` / `Terminated` instead.
-    if not _entry.installed() and threading.current_thread() is threading.main_thread():
+    if not _signals.installed() and threading.current_thread() is threading.main_thread():
         for s in (signal.SIGTERM, signal.SIGHUP):
             handlers[s] = signal.signal(s, _raise_terminated)
     try:

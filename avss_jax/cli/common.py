@@ -19,9 +19,9 @@ import uuid
 import numpy as np
 import tomli_w
 
-from .. import _entry
+from .. import _signals
 from ..config import absolutize_paths, apply_set, resolve_build
-from ..schema import ConfigError, esc
+from ..model.schema import ConfigError, esc
 
 
 class UserError(Exception):
@@ -114,7 +114,7 @@ def to_jsonable(v):
 
 
 def metrics_to_json(m: dict) -> dict:
-    from ..simulate import STATUS_NAMES
+    from ..sim.simulate import STATUS_NAMES
 
     out = {k: to_jsonable(v) for k, v in m.items()}
     out["status"] = STATUS_NAMES[int(m["status"])]
@@ -202,7 +202,7 @@ def _remove_live():
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-_entry.register(_remove_live)  # a signal ends the `avss` command without running atexit
+_signals.register(_remove_live)  # a signal ends the `avss` command without running atexit
 
 _SIGNALS = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
 

@@ -38,15 +38,15 @@ import time
 
 import numpy as np
 
-from ..schema import esc
+from ..model.schema import esc
 from .common import AtomicDir, UserError, add_config_args, read_config, to_jsonable
 
 
 def resolve_identify(section: dict, u_max: float) -> dict:
     """Validate `[identify]` strictly and fill defaults (the fields of
     `identification.IdentifySettings`); raises `UserError` naming `identify.<key>`."""
-    from ..identification import IdentifySettings
-    from ..schema import ConfigError, construct, read
+    from ..model.schema import ConfigError, construct, read
+    from ..studies.identification import IdentifySettings
 
     try:
         out = read(IdentifySettings, section, "identify")
@@ -83,8 +83,8 @@ def run(args) -> int:
     import jax.random as jr
 
     from ..config import build
-    from ..identification import identify_solver, run_identification
-    from ..params import ParameterError
+    from ..model.params import ParameterError
+    from ..studies.identification import identify_solver, run_identification
 
     scen = build(cfg)
     Ts = cfg["sim"]["Ts"]
@@ -124,7 +124,7 @@ def run(args) -> int:
         f"({time.time() - t_start:.0f} s)",
         flush=True,
     )
-    from ..model_io import save_model
+    from ..nn.model_io import save_model
 
     summary = out["summary"]
     with AtomicDir(args.out) as tmp:

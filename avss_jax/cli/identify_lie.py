@@ -1,6 +1,6 @@
 """`avss identify CONFIG --out DIR` with `identify.kind = "lie"`: train the Lie-derivative networks
-of `avss_jax.nn_lie` and write them as `model.eqx` + `model.json` (the NNIOL format,
-`avss_jax.model_io_lie`) plus `identification.json` (the fits on held-out states).
+of `avss_jax.nn.nn_lie` and write them as `model.eqx` + `model.json` (the NNIOL format,
+`avss_jax.nn.model_io_lie`) plus `identification.json` (the fits on held-out states).
 
 Data: the states of simulated closed loops (exact FBL with `data_poles` / `data_prefilter`, and
 the Table 2 PID) under eq (5) bumps over the grid `data_V` x `data_a`, tracking the config's
@@ -30,15 +30,15 @@ import time
 
 import numpy as np
 
-from ..schema import esc
+from ..model.schema import esc
 from .common import AtomicDir, UserError
 
 
 def resolve_lie(section: dict) -> dict:
     """Validate `[identify]` with `kind = "lie"` strictly (the fields of
     `nn_lie.LieIdentifySettings`); `UserError` naming `identify.<key>`."""
-    from ..nn_lie import LieIdentifySettings
-    from ..schema import ConfigError, construct, read
+    from ..model.schema import ConfigError, construct, read
+    from ..nn.nn_lie import LieIdentifySettings
 
     try:
         out = read(LieIdentifySettings, section, "identify")
@@ -52,9 +52,10 @@ def run_lie(args, cfg: dict) -> int:
     import jax.random as jr
 
     from ..config import build
-    from ..lm import Marq
-    from ..model_io_lie import save_lie
-    from ..nn_lie import LieStructure, closed_loop_states, fit_lie_networks, fit_report, lie_targets
+    from ..nn.lm import Marq
+    from ..nn.model_io_lie import save_lie
+    from ..nn.nn_lie import LieStructure, fit_lie_networks, fit_report
+    from ..studies.lie_data import closed_loop_states, lie_targets
 
     idc = resolve_lie(cfg["identify"])
     scen = build(cfg)

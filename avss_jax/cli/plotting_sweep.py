@@ -1,4 +1,4 @@
-"""Sweep figures (matplotlib, Agg). Edge code: reads the table that `avss_jax.sweep.assemble`
+"""Sweep figures (matplotlib, Agg). Edge code: reads the table that `avss_jax.studies.sweep.assemble`
 returns and writes PNGs.
 
 - `heatmap_<metric>.png`: J, the tracking metrics (rise time, overshoot), comfort (body
@@ -30,7 +30,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap, LogNorm  # noqa: E402
 
-from ..roads import iso8608_class_of  # noqa: E402
+from ..model.roads import iso8608_class_of  # noqa: E402
 
 HEAT_METRICS = (
     ("J", "J, eq (17)"),

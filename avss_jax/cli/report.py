@@ -25,7 +25,7 @@ def _cell(v):
 
 
 def _range(m: dict, key: str) -> str:
-    """` [min, max]` of the metric over the run's ensemble (`avss_jax.ensemble.spread`), if any."""
+    """` [min, max]` of the metric over the run's ensemble (`avss_jax.sim.ensemble.spread`), if any."""
     e = (m.get("ensemble") or {}).get(key)
     return "" if e is None else f" [{_cell(e['min'])}, {_cell(e['max'])}]"
 

@@ -10,7 +10,7 @@ from functools import partial
 
 import numpy as np
 
-from ..schema import esc
+from ..model.schema import esc
 from .common import AtomicDir, add_config_args, metrics_to_json, read_config, to_jsonable, write_toml
 
 
@@ -28,7 +28,7 @@ def add_parser(subparsers) -> None:
 
 def run(args) -> int:
     from .. import _runtime
-    from ..ensemble import perturb
+    from ..sim.ensemble import perturb
 
     sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
     cfg, scen = read_config(args.config, sets, scenario=True)
@@ -58,9 +58,9 @@ def _programs(scen, members):
     cache on; else jitted in this process."""
     import jax
 
-    from ..ensemble import evaluate_members, members_metrics
-    from ..experiment import evaluate, evaluate_jit
-    from ..metrics import step_metrics
+    from ..sim.ensemble import evaluate_members, members_metrics
+    from ..sim.experiment import evaluate, evaluate_jit
+    from ..sim.metrics import step_metrics
     from .programs import for_this_process
 
     programs = for_this_process()
@@ -85,7 +85,7 @@ def _preload_plotting():
 def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_members, step_metrics) -> int:
     import jax
 
-    from ..ensemble import spread
+    from ..sim.ensemble import spread
     from .figure_workers import controller_figure_job, summary_figure_jobs
     from .report import table4_markdown
 
@@ -152,7 +152,7 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
                 )
         passive = [c["name"] for c in cfg["controllers"] if c["kind"] == "passive"]
         if passive:  # comfort and road holding relative to the passive baseline
-            from ..metrics import ratios_to_passive
+            from ..sim.metrics import ratios_to_passive
 
             base = results[passive[0]]
             for mm in results.values():

@@ -1,5 +1,5 @@
 """`avss sweep CONFIG --out DIR`: run every controller of a config on every scenario of its
-`[sweep]` (spec: `avss_jax.sweep`), chunk by chunk, resumably, on one or several processes.
+`[sweep]` (spec: `avss_jax.studies.sweep`), chunk by chunk, resumably, on one or several processes.
 
 Writes into `DIR`:
 
@@ -17,7 +17,7 @@ Writes into `DIR`:
 - `sweep.parquet`: the same table in Apache Parquet (pyarrow; columnar and compressed), for large
   sweeps: `pyarrow.parquet.read_table(path)`, `pandas.read_parquet(path)`, polars or DuckDB.
 - `summary.json`: per controller, the worst case, percentiles and failure counts
-  (`avss_jax.sweep.summarize`); `sweep_info.json`: devices, processes, chunk timings and reuse.
+  (`avss_jax.studies.sweep.summarize`); `sweep_info.json`: devices, processes, chunk timings and reuse.
 - `config.toml`: the resolved config; `figures/`: heatmaps, distributions, side by side.
 
 The table and summary depend only on the config: an interrupted sweep, re-run, gives files
@@ -64,7 +64,7 @@ import traceback
 
 import numpy as np
 
-from ..schema import esc
+from ..model.schema import esc
 from .common import UserError, add_config_args, out_path, probe_writable, read_config
 from .sweep_processes import (
     HEARTBEAT_TIMEOUT_S,
@@ -189,7 +189,7 @@ def run(args) -> int:
         start_distributed(dist)
     cfg = read_config(args.config, args.set)
     if "sweep" not in cfg:
-        raise UserError(f"{args.config}: no [sweep] section (see `avss_jax.sweep` for the format)")
+        raise UserError(f"{args.config}: no [sweep] section (see `avss_jax.studies.sweep` for the format)")
     import jax
 
     from ..config import ConfigError
@@ -230,7 +230,7 @@ def run(args) -> int:
 def _sweep(args, cfg) -> int:
     import jax
 
-    from .. import sweep as S
+    from ..studies import sweep as S
 
     n_proc, me = jax.process_count(), jax.process_index()
     writer = me == 0
@@ -279,7 +279,7 @@ def _sweep(args, cfg) -> int:
 def _chunks(args, cfg, plan, store, stored, done, out, n_proc, me) -> int:
     import jax
 
-    from .. import sweep as S
+    from ..studies import sweep as S
 
     writer = me == 0
     runner = S.ChunkRunner(plan)

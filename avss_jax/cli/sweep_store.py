@@ -68,7 +68,7 @@ class SweepLock:
 
 class ChunkStore:
     """The completed chunks of one sweep in `DIR/chunks`. File I/O only; the numbers come from
-    `avss_jax.sweep.ChunkRunner`. Used by process 0 alone, under the `SweepLock`."""
+    `avss_jax.studies.sweep.ChunkRunner`. Used by process 0 alone, under the `SweepLock`."""
 
     def __init__(self, folder: str, plan):
         self.folder = folder

@@ -1,13 +1,13 @@
 """`avss tune CONFIG --out DIR`: gradient-based retuning of an FBL controller's poles.
 
-Edge code: validates the `[tune]` section, runs `avss_jax.tune.tune`, re-checks before and after
+Edge code: validates the `[tune]` section, runs `avss_jax.studies.tune.tune`, re-checks before and after
 on the exact plant with hard guards, and writes `tuned.toml`, `history.csv`, `metrics.json` and
 `figures/` atomically.
 
 The `[tune]` section (every key optional):
 
     controller = "fbl"            # the [[controllers]] entry to tune (kind "fbl")
-    factors = ["pair", "pair"]    # pole structure, avss_jax.poles ("real" / "pair")
+    factors = ["pair", "pair"]    # pole structure, avss_jax.model.poles ("real" / "pair")
     s_max = 0.0                   # speed bound |p| < s_max in rad/s (0: none)
     iterations = 100
     optimizer = "adam"            # adam, adamw, sgd, rmsprop, adabelief
@@ -38,14 +38,14 @@ import time
 import numpy as np
 
 from ..config import ConfigError
-from ..schema import construct, esc, keys_of, read
+from ..model.schema import construct, esc, keys_of, read
 from .common import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
 
 
 def resolve_tune(cfg: dict) -> dict:
     """Validate `cfg["tune"]` strictly and fill in defaults: the keys of `TuneConfig` and of
     `TuneSettings` (one table). Raises `ConfigError` naming `tune.<key>`."""
-    from ..tune_settings import TuneConfig, TuneSettings
+    from ..studies.tune_settings import TuneConfig, TuneSettings
 
     raw = cfg.get("tune", {})
     if not isinstance(raw, dict):
@@ -117,12 +117,12 @@ def prepare(cfg: dict, scen) -> dict:
     (`t`), the `PoleParam`, the `TuneSettings`, the tuning grid (`plants`, `roads`, `rows`), the
     jittered `problem` and the unjittered `base`, the `validation` and `hold`-out sets, `theta0`
     and the optimiser (shared with `experiments.tune_vs_random` and the tests)."""
-    from ..poles import PoleParam
-    from ..tune import make_optimizer
-    from ..tune_objective import Problem
-    from ..tune_scenarios import jitter, make_scenarios
-    from ..tune_settings import TuneSettings
-    from ..tune_validation import Validation
+    from ..model.poles import PoleParam
+    from ..studies.tune import make_optimizer
+    from ..studies.tune_objective import Problem
+    from ..studies.tune_scenarios import jitter, make_scenarios
+    from ..studies.tune_settings import TuneSettings
+    from ..studies.tune_validation import Validation
 
     t = resolve_tune(cfg)
     ctrl = scen.controllers[t["controller"]]
@@ -167,8 +167,8 @@ def prepare(cfg: dict, scen) -> dict:
 def run(args) -> int:
     import jax.numpy as jnp
 
-    from ..tune import tune
-    from ..tune_validation import evaluate_set, trajectory, validate
+    from ..studies.tune import tune
+    from ..studies.tune_validation import evaluate_set, trajectory, validate
     from .plotting import control_figure, loss_figure, travel_figure
 
     cfg, scen = read_config(args.config, args.set, scenario=True)

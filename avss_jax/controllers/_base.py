@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float, PyTree
 
-from ..params import PlantParams
+from ..model.params import PlantParams
 
 
 class Measurement(eqx.Module):
@@ -105,7 +105,7 @@ class BuildContext:
     - `Ts`: the loop's sample time `sim.Ts` (s);
     - `load(kind, key, path)`: reads a model file (`kind` "nniol" or "lie") and returns
       `(model, Ts_model)`, raising `ConfigError` naming `key`. The CLI edge supplies it
-      (`avss_jax.cli.model_files.load`); the core does no file I/O.
+      (`avss_jax.nn.model_files.load`); the core does no file I/O.
     """
 
     model: PlantParams
@@ -116,7 +116,7 @@ class BuildContext:
 
 class AbstractControllerConfig(eqx.Module):
     """The `[[controllers]]` keys of a controller kind whose keys are not the controller's own
-    fields: its fields are the keys (`avss_jax.schema`), `__check_init__` validates them and
+    fields: its fields are the keys (`avss_jax.model.schema`), `__check_init__` validates them and
     `build` makes the controller. (A controller whose fields *are* its keys, such as `PID`, is
     its own config class.) A key left `None` (`u_max`) takes the `BuildContext`'s value in `build`.
     """

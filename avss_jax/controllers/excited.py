@@ -15,7 +15,7 @@ class Excited(AbstractController):
 
     With `base = None` the input is the excitation alone (open loop: "play this sequence").
     The base controller is stepped every `hold` samples only, i.e. it runs at `hold * Ts`.
-    `avss_jax.identification_data.generate_data` drives the plant with it.
+    `avss_jax.studies.identification_data.generate_data` drives the plant with it.
 
     **Arguments:**
 

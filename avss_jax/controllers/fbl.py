@@ -10,9 +10,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .. import poles as _poles
-from ..params import ParameterError, PlantParams, _f, check_nonnegative, check_positive
-from ..plant import (
+from ..model import poles as _poles
+from ..model.params import ParameterError, PlantParams, _f, check_nonnegative, check_positive
+from ..model.plant import (
     _drift_terms,
     drift,
     input_vector,
@@ -22,8 +22,8 @@ from ..plant import (
     smooth_terms_derivatives,
     travel,
 )
-from ..reference import Prefilter, char_poly
-from ..schema import Poles
+from ..model.reference import Prefilter, char_poly
+from ..model.schema import Poles
 from ._base import AbstractController, AbstractControllerConfig, BuildContext
 
 # eq (39): the paper's poles, exactly as printed.

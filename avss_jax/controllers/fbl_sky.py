@@ -46,8 +46,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..params import PlantParams, _f, check_nonnegative, check_positive
-from ..plant import travel
+from ..model.params import PlantParams, _f, check_nonnegative, check_positive
+from ..model.plant import travel
 from ._base import BuildContext
 from .fbl import AbstractFBL, AbstractFBLConfig, lie_terms
 

@@ -1,6 +1,6 @@
 """NNFBL: feedback linearisation of an identified NNIOL model with pole placement, eqs (44)-(48).
 
-The model (eq (43), `avss_jax.nniol`) is `y(i) = f~(phi_f(i)) + g~(phi_g(i)) u(i-d)` at the model
+The model (eq (43), `avss_jax.nn.nniol`) is `y(i) = f~(phi_f(i)) + g~(phi_g(i)) u(i-d)` at the model
 sample time `T_m = hold * Ts`. As in NNCTRL's feedback-linearisation controller, at model instant
 `j` the input `u(j)` is chosen so that the model's `y(j+d)` equals a virtual input `nu(j)`:
 
@@ -31,11 +31,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .. import poles as _poles
-from ..nniol import NNIOLModel, regressors
-from ..params import ParameterError, _f, check_nonnegative, check_positive
-from ..poles import char_poly
-from ..schema import ConfigPath, Poles
+from ..model import poles as _poles
+from ..model.params import MAX_SAMPLES, ParameterError, _f, check_nonnegative, check_positive
+from ..model.poles import char_poly
+from ..model.schema import ConfigPath, Poles
+from ..nn.model_io import model_paths
+from ..nn.nniol import NNIOLModel, regressors
 from ._base import AbstractController, AbstractControllerConfig, BuildContext
 
 
@@ -162,7 +163,7 @@ def am_coefficients(poles, domain: str, T_model: float) -> np.ndarray:
 
     **Returns:**
 
-    The real coefficients, `(n,)` (`avss_jax.poles.char_poly` of the `z_i`).
+    The real coefficients, `(n,)` (`avss_jax.model.poles.char_poly` of the `z_i`).
     """
     re, im = _poles.to_arrays(poles)
     p = np.asarray(re) + 1j * np.asarray(im)
@@ -178,9 +179,6 @@ def model_hold(Ts_model: float | None, Ts: float, model_file: str) -> int:
     """The model sample time in loop samples (`Ts_model / Ts`, 1 if `None`); raises
     `ParameterError("model_file", ...)`, naming the sidecar of `model_file`, if it is not a
     whole number of samples."""
-    from ..model_io import model_paths
-    from ..simulate import MAX_SAMPLES
-
     where = model_paths(model_file)[1]
     if Ts_model is None:
         return 1

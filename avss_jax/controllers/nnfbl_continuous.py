@@ -1,7 +1,7 @@
 """NN feedback linearisation of the continuous plant (Yesildirek & Lewis 1995).
 
 The exact FBL law of eqs (38), (41) (`avss_jax.controllers.fbl.FBL`) with the two model terms
-replaced by the networks of `avss_jax.nn_lie`:
+replaced by the networks of `avss_jax.nn.nn_lie`:
 
     u = (nu - F~(x)) / G~(x),   nu = r'''' - a3 e''' - a2 e'' - a1 e' - a0 e,   e^(i) = y^(i) - r^(i),
 
@@ -19,9 +19,9 @@ from typing import ClassVar
 
 import equinox as eqx
 
-from ..nn_lie import LieNetworks
-from ..reference import Prefilter
-from ..schema import ConfigPath, Poles
+from ..model.reference import Prefilter
+from ..model.schema import ConfigPath, Poles
+from ..nn.nn_lie import LieNetworks
 from ._base import AbstractControllerConfig, BuildContext
 from .fbl import AbstractFBL, check_law_keys, law_fields, lie_derivatives
 from .nnfbl import required_file

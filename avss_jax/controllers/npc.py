@@ -26,7 +26,7 @@ residual `[r - yhat - dhat; sqrt(rho) du]`, warm-started from the previous insta
 shifted by one sample, in the scaled variable `v = U / u_max`. A pass solves
 `(J_F'J_F + lambda diag(J_F'J_F)) h_F = -J_F'res` on the free set `F` (the inputs not held at a bound by a
 gradient pointing out of the box), clips the candidate to the box and keeps it only if `J`
-fell; `lambda` follows NNSYSID `marq`'s rule (`avss_jax.lm.marq_lambda_update`). The whole
+fell; `lambda` follows NNSYSID `marq`'s rule (`avss_jax.nn.lm.marq_lambda_update`). The whole
 solve is traced (a fixed number of passes), so the controller runs inside the simulator's
 `lax.scan`, under `vmap` and `grad`, like every other controller. Counted: `n_saturated` (model
 instants with `|u(j)| = u_max`) and `n_rejected` (passes whose candidate did not lower `J`).
@@ -39,10 +39,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..lm import marq_lambda_update
-from ..nniol import NNIOLModel, regressors
-from ..params import ParameterError, _f, check_nonnegative
-from ..schema import ConfigPath
+from ..model.params import ParameterError, _f, check_nonnegative
+from ..model.schema import ConfigPath
+from ..nn.lm import marq_lambda_update
+from ..nn.nniol import NNIOLModel, regressors
 from ._base import AbstractController, AbstractControllerConfig, BuildContext
 from .nnfbl import model_hold, required_file
 

@@ -6,7 +6,7 @@ import dataclasses
 
 import jax.numpy as jnp
 
-from ..params import PlantParams
+from ..model.params import PlantParams
 from ._base import AbstractController
 
 

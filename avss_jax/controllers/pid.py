@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..params import _check, _f, check_nonnegative, check_positive
+from ..model.params import _check, _f, check_nonnegative, check_positive
 from ._base import AbstractController
 
 

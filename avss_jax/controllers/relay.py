@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..params import _f
+from ..model.params import _f
 from ._base import AbstractController
 
 
