@@ -118,6 +118,8 @@ def load_config(path: str, sets: list[str] | None = None):
     Raises `ConfigError` (a bad value, naming its key) or `UserError` (a missing or unreadable
     file), each with a one-line message.
     """
+    # `import avss_jax` imports the standard library only (module docstring): the configs, JAX
+    # and NumPy load on first use
     from .cli.common import read_config
 
     return read_config(path, sets, scenario=True)

@@ -188,7 +188,7 @@ def configure_devices() -> None:
 def enable_x64() -> None:
     """Switch JAX's float64 on (`jax_enable_x64`; module docstring). Imports JAX; starts no
     backend."""
-    import jax
+    import jax  # this module is stdlib-only at import: the command imports it before JAX
 
     jax.config.update("jax_enable_x64", True)
 
@@ -206,7 +206,7 @@ def cache_dir() -> str | None:
 
 def configure_cache() -> None:
     """Switch JAX's persistent compilation cache on (module docstring)."""
-    import jax
+    import jax  # this module is stdlib-only at import: the command imports it before JAX
 
     if jax.config.jax_compilation_cache_dir:  # the user's own JAX_COMPILATION_CACHE_DIR
         STATE["cache"] = jax.config.jax_compilation_cache_dir
@@ -231,7 +231,7 @@ def configure_cache() -> None:
 def describe() -> str:
     """One line: the devices JAX runs on and where they came from, the instruction set and the
     compilation cache. Starts JAX's backend."""
-    import jax
+    import jax  # this module is stdlib-only at import: the command imports it before JAX
 
     devs = jax.local_devices()
     kind = devs[0].platform

@@ -12,6 +12,8 @@ themselves (`avss_jax._runtime.enable_x64`).
 
 from __future__ import annotations
 
+import jax
+
 HOW = 'call jax.config.update("jax_enable_x64", True) before using avss_jax'
 
 
@@ -28,7 +30,6 @@ def require_x64(what: str) -> None:
 
     **Returns:** nothing.
     """
-    import jax
 
     if not jax.config.jax_enable_x64:
         raise X64Error(f"avss_jax.{what} needs 64-bit floats (jax_enable_x64 is off): {HOW}")

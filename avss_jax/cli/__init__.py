@@ -76,7 +76,7 @@ class _Parser(argparse.ArgumentParser):
 
 def make_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="avss", description=__doc__.splitlines()[0])
-    from .common import _version
+    from .common import _version  # this package is stdlib-only at import (module docstring)
 
     parser.add_argument("--version", action="version", version=f"avss {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -91,13 +91,13 @@ CHECK_OUT = ("run", "identify", "tune")
 
 
 def _raise_terminated(signum, frame):
-    from .common import Terminated
+    from .common import Terminated  # this package is stdlib-only at import (module docstring)
 
     raise Terminated(signum)
 
 
 def _quick_exit(rc: int) -> None:
-    from .. import _runtime
+    from .. import _runtime  # this package is stdlib-only at import (module docstring)
 
     if not _runtime.is_cli() or _other_threads() or sys.getprofile() or sys.gettrace():
         return  # a profiler or coverage tracer writes its results in the normal exit
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     A finished `avss run` process (the command itself, `argv` from its command line) ends at
     once after the `atexit` handlers: the interpreter's teardown of JAX's objects and modules was
     ~0.2 s of a ~3 s open-loop run, and nothing is left to write by then."""
-    from .. import _runtime
+    from .. import _runtime  # this package is stdlib-only at import (module docstring)
 
     _runtime.configure_xla()  # before the parser's imports; nothing if the entry point did it
     parser = make_parser()
@@ -146,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    # this package is stdlib-only at import (module docstring): JAX and NumPy load here
     from ..model.schema import ConfigError, esc
     from .common import Terminated, UserError, check_out
 

@@ -22,6 +22,7 @@ import tomli_w
 from .. import _signals
 from ..config import absolutize_paths, apply_set, resolve_build
 from ..model.schema import ConfigError, esc
+from ..sim.simulate import STATUS_NAMES
 
 
 class UserError(Exception):
@@ -114,8 +115,6 @@ def to_jsonable(v):
 
 
 def metrics_to_json(m: dict) -> dict:
-    from ..sim.simulate import STATUS_NAMES
-
     out = {k: to_jsonable(v) for k, v in m.items()}
     out["status"] = STATUS_NAMES[int(m["status"])]
     return out

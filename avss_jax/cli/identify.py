@@ -36,17 +36,20 @@ import os
 import sys
 import time
 
+import jax.random as jr
 import numpy as np
 
-from ..model.schema import esc
+from ..config import build
+from ..model.params import ParameterError
+from ..model.schema import ConfigError, construct, esc, read
+from ..nn.model_io import save_model
+from ..studies.identification import IdentifySettings, identify_solver, run_identification
 from .common import AtomicDir, UserError, add_config_args, read_config, to_jsonable
 
 
 def resolve_identify(section: dict, u_max: float) -> dict:
     """Validate `[identify]` strictly and fill defaults (the fields of
     `identification.IdentifySettings`); raises `UserError` naming `identify.<key>`."""
-    from ..model.schema import ConfigError, construct, read
-    from ..studies.identification import IdentifySettings
 
     try:
         out = read(IdentifySettings, section, "identify")
@@ -79,12 +82,6 @@ def run(args) -> int:
         return run_lie(args, cfg)
     u_max = cfg["plant"]["u_max"]
     idc = resolve_identify(cfg.get("identify", {}), u_max)
-
-    import jax.random as jr
-
-    from ..config import build
-    from ..model.params import ParameterError
-    from ..studies.identification import identify_solver, run_identification
 
     scen = build(cfg)
     Ts = cfg["sim"]["Ts"]
@@ -124,7 +121,6 @@ def run(args) -> int:
         f"({time.time() - t_start:.0f} s)",
         flush=True,
     )
-    from ..nn.model_io import save_model
 
     summary = out["summary"]
     with AtomicDir(args.out) as tmp:
@@ -137,6 +133,7 @@ def run(args) -> int:
         with open(os.path.join(tmp, "identification.json"), "w") as f:
             json.dump(to_jsonable_tree(summary), f, indent=2)
         if not args.no_figures:
+            # matplotlib loads only to draw, not at the command's start-up
             from .plotting_identify import write_identify_figures
 
             write_identify_figures(os.path.join(tmp, "figures"), out)

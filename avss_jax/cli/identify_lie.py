@@ -28,17 +28,21 @@ import json
 import os
 import time
 
+import jax.random as jr
 import numpy as np
 
-from ..model.schema import esc
+from ..config import build
+from ..model.schema import ConfigError, construct, esc, read
+from ..nn.lm import Marq
+from ..nn.model_io_lie import save_lie
+from ..nn.nn_lie import LieIdentifySettings, LieStructure, fit_lie_networks, fit_report
+from ..studies.lie_data import closed_loop_states, lie_targets
 from .common import AtomicDir, UserError
 
 
 def resolve_lie(section: dict) -> dict:
     """Validate `[identify]` with `kind = "lie"` strictly (the fields of
     `nn_lie.LieIdentifySettings`); `UserError` naming `identify.<key>`."""
-    from ..model.schema import ConfigError, construct, read
-    from ..nn.nn_lie import LieIdentifySettings
 
     try:
         out = read(LieIdentifySettings, section, "identify")
@@ -49,14 +53,6 @@ def resolve_lie(section: dict) -> dict:
 
 
 def run_lie(args, cfg: dict) -> int:
-    import jax.random as jr
-
-    from ..config import build
-    from ..nn.lm import Marq
-    from ..nn.model_io_lie import save_lie
-    from ..nn.nn_lie import LieStructure, fit_lie_networks, fit_report
-    from ..studies.lie_data import closed_loop_states, lie_targets
-
     idc = resolve_lie(cfg["identify"])
     scen = build(cfg)
     t0 = time.time()

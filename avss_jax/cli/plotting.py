@@ -8,6 +8,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .figure_jobs import run_figure_jobs
+
 PLOT_LIMIT = 1e12  # in plotted units: beyond it (or non-finite) a sample is not drawn
 
 
@@ -112,7 +114,6 @@ def chaos_figure(t, dys: dict, rel, path):
     """`|y_member - y|` against time for each controller: the travel change when the plant's
     parameters move by `rel` relative (an ensemble's first member). A loop that contracts stays
     near `rel` times the travel; a chaotic one grows to millimetres."""
-    import numpy as np
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for name, dy in dys.items():
@@ -143,7 +144,6 @@ def draw(jobs) -> None:
 def write_run_figures(fig_dir, t, w, y_ref, ys, us, u_max, dys=None, rel=None):
     """Every figure of `avss run` in `fig_dir`: road (Fig. 3), travel (Figs 6, 7) of all and of
     each controller, control (Figs 8, 9), and the chaos figure with an ensemble."""
-    from .figure_workers import run_figure_jobs
 
     draw(run_figure_jobs(fig_dir, t, w, y_ref, ys, us, u_max, dys, rel))
 

@@ -44,7 +44,11 @@ import types
 
 import equinox as eqx
 import jax
+import jaxlib
 import numpy as np
+from jax.experimental import serialize_executable
+
+from .. import _runtime
 
 MAX_ENTRIES = 128  # ~0.1-2 MB each
 _FINGERPRINT: list = []
@@ -63,7 +67,6 @@ def _code_fingerprint() -> bytes:
                     h.update(os.path.relpath(p, root).encode())
                     with open(p, "rb") as fh:
                         h.update(hashlib.sha256(fh.read()).digest())
-        import jaxlib
 
         dev = jax.devices()[0]
         env = (
@@ -132,7 +135,6 @@ class _Aval:
 def for_this_process() -> Programs | None:
     """The `Programs` of an `avss` command whose compilation cache is on (`programs/` beside
     JAX's entries), else None (`cli.main([...])` called from Python, `AVSS_JAX_CACHE=0`)."""
-    from .. import _runtime
 
     cache = _runtime.STATE.get("cache")
     return Programs(os.path.join(cache, "programs")) if cache and _runtime.is_cli() else None
@@ -162,8 +164,6 @@ class Programs:
             return
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
-
-            from .. import _runtime
 
             self._pool = ThreadPoolExecutor(min(_runtime.cores(), 4))
         self._pending[key] = self._pool.submit(self._read, key)
@@ -225,7 +225,6 @@ class Programs:
         path = self._path(key)
         if path is None or not os.path.exists(path):
             return None
-        from jax.experimental import serialize_executable
 
         try:
             with open(path, "rb") as f:
@@ -278,8 +277,6 @@ class Programs:
         return compiled, out_defs[0]
 
     def _write(self, path, compiled, out_def):
-        from jax.experimental import serialize_executable
-
         try:
             targets = sorted(set(re.findall(r'custom_call_target="([^"]+)"', compiled.as_text())))
             if any(not t.startswith("lapack_") for t in targets):

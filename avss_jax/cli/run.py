@@ -8,10 +8,19 @@ import os
 import threading
 from functools import partial
 
+import jax
 import numpy as np
 
+from .. import _runtime
 from ..model.schema import esc
+from ..sim.ensemble import evaluate_members, members_metrics, perturb, spread
+from ..sim.experiment import evaluate, evaluate_jit
+from ..sim.metrics import ratios_to_passive, step_metrics
 from .common import AtomicDir, add_config_args, metrics_to_json, read_config, to_jsonable, write_toml
+from .figure_jobs import controller_figure_job, summary_figure_jobs
+from .figure_workers import MIN_AXES, FigureWorkers
+from .programs import for_this_process
+from .report import table4_markdown
 
 
 def add_parser(subparsers) -> None:
@@ -27,9 +36,6 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from .. import _runtime
-    from ..sim.ensemble import perturb
-
     sets = list(args.set) + ([f"ensemble.n={args.ensemble}"] if args.ensemble is not None else [])
     cfg, scen = read_config(args.config, sets, scenario=True)
     ens = cfg["ensemble"]
@@ -37,8 +43,6 @@ def run(args) -> int:
     programs, calls = _programs(scen, members)
     workers = None
     if _runtime.is_cli():  # the figures' matplotlib loads beside the JAX work
-        from .figure_workers import MIN_AXES, FigureWorkers
-
         if 3 + 2 * len(scen.controllers) >= MIN_AXES:
             workers = FigureWorkers(min(_runtime.cores(), 4))
         else:
@@ -56,12 +60,6 @@ def _programs(scen, members):
     """`(programs, (evaluate, evaluate_members, step_metrics))`: through `cli.programs` (kept on
     disk, their entries read in background threads from now on) for the `avss` command with its
     cache on; else jitted in this process."""
-    import jax
-
-    from ..sim.ensemble import evaluate_members, members_metrics
-    from ..sim.experiment import evaluate, evaluate_jit
-    from ..sim.metrics import step_metrics
-    from .programs import for_this_process
 
     programs = for_this_process()
     if programs is None:  # one cached executable for step_metrics, not ~400 eager ops
@@ -83,12 +81,6 @@ def _preload_plotting():
 
 
 def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_members, step_metrics) -> int:
-    import jax
-
-    from ..sim.ensemble import spread
-    from .figure_workers import controller_figure_job, summary_figure_jobs
-    from .report import table4_markdown
-
     ens = cfg["ensemble"]
     # The output folder is opened first, so that figure workers can draw each controller's
     # figure as soon as it has run (`cli.figure_workers`); a failure still leaves no folder.
@@ -152,8 +144,6 @@ def _run(args, cfg, scen, members, programs, workers, evaluate_jit, evaluate_mem
                 )
         passive = [c["name"] for c in cfg["controllers"] if c["kind"] == "passive"]
         if passive:  # comfort and road holding relative to the passive baseline
-            from ..sim.metrics import ratios_to_passive
-
             base = results[passive[0]]
             for mm in results.values():
                 ratio = ratios_to_passive({k: v for k, v in mm.items() if v is not None}, base)

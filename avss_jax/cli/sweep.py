@@ -62,10 +62,14 @@ import sys
 import time
 import traceback
 
+import jax
 import numpy as np
 
+from .. import _runtime
+from ..config import ConfigError
 from ..model.schema import esc
-from .common import UserError, add_config_args, out_path, probe_writable, read_config
+from ..studies import sweep as S
+from .common import Terminated, UserError, add_config_args, out_path, probe_writable, read_config
 from .sweep_processes import (
     HEARTBEAT_TIMEOUT_S,
     INIT_TIMEOUT_S,
@@ -190,9 +194,6 @@ def run(args) -> int:
     cfg = read_config(args.config, args.set)
     if "sweep" not in cfg:
         raise UserError(f"{args.config}: no [sweep] section (see `avss_jax.studies.sweep` for the format)")
-    import jax
-
-    from ..config import ConfigError
 
     n_proc, me = jax.process_count(), jax.process_index()
     if n_proc == 1:
@@ -217,7 +218,6 @@ def run(args) -> int:
                 f"({_first_line(e)}); the chunks done so far are stored: run the same command "
                 "again to resume",
             )
-        from .common import Terminated
 
         if isinstance(e, Terminated) and e.args:  # SIGTERM/SIGHUP, raised by cli.main's handler
             _abort(128 + int(e.args[0]), f"avss: terminated (signal {e.args[0]})")
@@ -228,10 +228,6 @@ def run(args) -> int:
 
 
 def _sweep(args, cfg) -> int:
-    import jax
-
-    from ..studies import sweep as S
-
     n_proc, me = jax.process_count(), jax.process_index()
     writer = me == 0
     refusal = out = None
@@ -277,15 +273,10 @@ def _sweep(args, cfg) -> int:
 
 
 def _chunks(args, cfg, plan, store, stored, done, out, n_proc, me) -> int:
-    import jax
-
-    from ..studies import sweep as S
-
     writer = me == 0
     runner = S.ChunkRunner(plan)
     nc = len(plan.controllers)
     devs = runner.devices
-    from .. import _runtime
 
     _log(_runtime.describe())
     _log(

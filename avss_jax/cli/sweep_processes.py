@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import os
 
+import jax
+
+from .. import _runtime
 from .common import UserError
 
 # Passed to `jax.distributed.initialize` (its defaults in jax 0.10.2: 300, 100, 300 s).
@@ -73,9 +76,6 @@ def start_distributed(kw: dict) -> None:
     before it reads the config, whose scenario is made of arrays). Raises `UserError` for a
     backend already started (`cli.main([...])` called from Python after a JAX computation) or
     arguments that `jax.distributed.initialize` refuses."""
-    import jax
-
-    from .. import _runtime
 
     if jax.distributed.is_initialized():
         return

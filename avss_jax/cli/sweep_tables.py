@@ -37,6 +37,7 @@ def write_csv(path: str, cols: dict, block: int = 4096) -> None:
 
 
 def write_parquet(path: str, cols: dict) -> None:
+    # pyarrow (~0.1 s to import) loads only to write the table, not at the command's start-up
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -58,6 +59,7 @@ def write_outputs(out: str, cfg, plan, cols, summary, info, figures: bool) -> No
     with open(os.path.join(tmp, "sweep_info.json"), "w") as f:
         json.dump(info, f, indent=2)
     if figures:
+        # matplotlib loads only to draw, not at the command's start-up
         from .plotting_sweep import write_sweep_figures
 
         write_sweep_figures(os.path.join(tmp, "figures"), plan, cols)

@@ -35,17 +35,23 @@ import os
 import sys
 import time
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..config import ConfigError
+from ..model.poles import PoleParam
 from ..model.schema import construct, esc, keys_of, read
+from ..studies.tune import make_optimizer, tune
+from ..studies.tune_objective import Problem
+from ..studies.tune_scenarios import jitter, make_scenarios
+from ..studies.tune_settings import TuneConfig, TuneSettings
+from ..studies.tune_validation import Validation, evaluate_set, trajectory, validate
 from .common import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
 
 
 def resolve_tune(cfg: dict) -> dict:
     """Validate `cfg["tune"]` strictly and fill in defaults: the keys of `TuneConfig` and of
     `TuneSettings` (one table). Raises `ConfigError` naming `tune.<key>`."""
-    from ..studies.tune_settings import TuneConfig, TuneSettings
 
     raw = cfg.get("tune", {})
     if not isinstance(raw, dict):
@@ -117,12 +123,6 @@ def prepare(cfg: dict, scen) -> dict:
     (`t`), the `PoleParam`, the `TuneSettings`, the tuning grid (`plants`, `roads`, `rows`), the
     jittered `problem` and the unjittered `base`, the `validation` and `hold`-out sets, `theta0`
     and the optimiser (shared with `experiments.tune_vs_random` and the tests)."""
-    from ..model.poles import PoleParam
-    from ..studies.tune import make_optimizer
-    from ..studies.tune_objective import Problem
-    from ..studies.tune_scenarios import jitter, make_scenarios
-    from ..studies.tune_settings import TuneSettings
-    from ..studies.tune_validation import Validation
 
     t = resolve_tune(cfg)
     ctrl = scen.controllers[t["controller"]]
@@ -165,10 +165,7 @@ def prepare(cfg: dict, scen) -> dict:
 
 
 def run(args) -> int:
-    import jax.numpy as jnp
-
-    from ..studies.tune import tune
-    from ..studies.tune_validation import evaluate_set, trajectory, validate
+    # matplotlib loads only when the command runs, not at the parser's start-up
     from .plotting import control_figure, loss_figure, travel_figure
 
     cfg, scen = read_config(args.config, args.set, scenario=True)
@@ -321,8 +318,6 @@ def _poles_text(poles) -> str:
 
 
 def _write_history(path, history, param, sky=False):
-    import jax.numpy as jnp
-
     keys = [k for k in history[0] if k != "theta"]
     n = param.n_poles
     n_extra = len(history[0]["theta"]) - param.n_params

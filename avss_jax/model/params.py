@@ -33,6 +33,7 @@ import dataclasses
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 # The most samples of one simulated trajectory (`avss_jax.sim.simulate.Simulator`).
@@ -141,8 +142,6 @@ def check_nonnegative(module: eqx.Module, names) -> None:
 
 
 def _check(module, names, ok, what):
-    import numpy as np
-
     for name in names:
         value = getattr(module, name)
         try:

@@ -243,7 +243,6 @@ def linearise(p: PlantParams, x0: Float[Array, " 6"] | None = None) -> Float[Arr
     linear spring and damper: at zero relative velocity the exact `sqrt|v|` term has an infinite
     slope.
     """
-    import jax
 
     x0 = jnp.zeros(6) if x0 is None else x0
     return jax.jacfwd(drift)(x0, p)

@@ -16,18 +16,15 @@ import math
 import os
 
 from ..model.schema import ConfigError, esc
+from .model_io import ModelFileError, model_paths, read_model
+from .model_io_lie import load_lie
 
 _CACHE: dict = {}
 
 
 def load(kind: str, key: str, path: str):
     """`(model, Ts_model)` of the model file at `path` (module docstring)."""
-    if kind == "lie":
-        from .model_io_lie import ModelFileError, model_paths
-        from .model_io_lie import load_lie as read
-    else:
-        from .model_io import ModelFileError, model_paths
-        from .model_io import read_model as read
+    read = load_lie if kind == "lie" else read_model
 
     if "\x00" in path:  # no file name holds one (os.stat raises ValueError, not OSError)
         raise ConfigError(f"{key}: {esc(path)}: a file path cannot hold a NUL character")

@@ -34,6 +34,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray
 
+from ..model import poles
 from ..model.params import ParameterError
 from ..model.schema import Poles
 from .lm import Marq
@@ -67,8 +68,6 @@ class LieIdentifySettings(eqx.Module):
     n_restarts: int = 1
 
     def __check_init__(self):
-        from ..model import poles
-
         for k in (
             "n_train",
             "n_test",

@@ -44,6 +44,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -120,8 +121,6 @@ def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.
         sse = 100 * jnp.abs(mean_tail - y1) / jnp.where(mag > 0, mag, 1.0)
         nan = jnp.nan
         return jnp.where(ok, rise, nan), jnp.where(ok, over, nan), jnp.where(ok, sse, nan)
-
-    import jax
 
     return jax.vmap(one)(times, ends, prev, levels)
 

@@ -152,10 +152,11 @@ class Solution(eqx.Module):
 
 def _term_and_solver(sim: Simulator):
     """The diffrax term of the plant and an instance of `sim.solver`'s class (imports diffrax)."""
+    # diffrax (~0.9 s to import) loads only for the adaptive solvers, not at the CLI's start-up
     import diffrax
 
     if SOLVERS[sim.solver] == "RK4":
-        from ..model.rk4 import RK4 as cls
+        from ..model.rk4 import RK4 as cls  # a diffrax solver: loads with diffrax, as above
     else:
         cls = getattr(diffrax, SOLVERS[sim.solver])
     return diffrax.ODETerm(vector_field), cls()
@@ -165,7 +166,7 @@ def _advance(sim: Simulator, x, t0, args):
     """Integrate the plant over one sample `[t0, t0 + Ts]` with the input held. Returns (x1, ok)."""
     t1 = t0 + sim.Ts
     if sim.adaptive:
-        import diffrax
+        import diffrax  # only for the adaptive solvers (`_term_and_solver`)
 
         term, solver = _term_and_solver(sim)
         controller = diffrax.PIDController(rtol=sim.rtol, atol=sim.atol)

@@ -32,7 +32,7 @@ from jaxtyping import Array, Float
 
 from ..controllers import AbstractController, Measurement
 from ..model.params import PlantParams
-from ..model.plant import travel, vector_field
+from ..model.plant import outputs, travel, vector_field
 from ..model.reference import StepSequence
 from ..model.roads import Flat, Sine
 from .simulate import Simulator, simulate_jit
@@ -104,7 +104,6 @@ def sine_response(
     the reference at 0; each output's complex amplitude over `amplitude` at `f`, fitted by least
     squares to the samples after `t_settle` (use a whole number of periods). Same keys as
     `transmissibility`."""
-    from ..model.plant import outputs
 
     sim = Simulator(t_final=t_final, Ts=Ts)
     sol = simulate_jit(plant, Sine(amplitude, f), controller, StepSequence([0.0], [0.0]), sim)

@@ -37,6 +37,8 @@ from ..model.params import MAX_SAMPLES, ParameterError, PlantParams
 from ..model.reference import StepSequence
 from ..model.roads import AbstractRoad
 from ..nn.lm import Marq, result_code
+from ..nn.nniol import NNIOLStructure
+from ..nn.nniol_fit import fit_nniol
 from .identification_data import decimate, excitation_signal, generate_data, split
 from .identification_validate import validate
 
@@ -188,8 +190,6 @@ def run_identification(
     A dict: `model`, `result` (`RestartsResult`), `train`/`val` records, `validation` (see
     `validate`), `data` (the full-rate record), `data_status` and a JSON-ready `summary`.
     """
-    from ..nn.nniol import NNIOLStructure
-    from ..nn.nniol_fit import fit_nniol
 
     require_x64("run_identification")
     k_exc, k_ref, k_init = jr.split(key, 3)

@@ -9,6 +9,7 @@ import dataclasses
 import equinox as eqx
 
 from ..model.params import ParameterError
+from ..model.poles import FACTORS
 from ..sim.metrics import MetricSettings
 
 AGGREGATES = ("mean", "softmax", "cvar")
@@ -183,8 +184,6 @@ class TuneConfig(eqx.Module):
     holdout: ScenarioGrid = ScenarioGrid()
 
     def __check_init__(self):
-        from ..model.poles import FACTORS
-
         if not self.factors or any(f not in FACTORS for f in self.factors):
             raise ParameterError("factors", f"each must be one of {', '.join(FACTORS)}")
         if sum(1 if f == "real" else 2 for f in self.factors) != 4:

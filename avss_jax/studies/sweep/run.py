@@ -24,6 +24,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -92,7 +93,6 @@ def to_host(a: jax.Array) -> np.ndarray:
     """A (possibly multi-host) sharded array, gathered to NumPy on every process."""
     if getattr(a, "is_fully_addressable", True):
         return np.asarray(a)
-    from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.process_allgather(a, tiled=True))
 
