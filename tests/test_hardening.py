@@ -17,7 +17,7 @@ import pytest
 
 import avss_jax as av
 from avss_jax import cli
-from avss_jax.sim.metrics import MetricSettings, compute_metrics
+from avss_jax.sim.metrics import MetricSettings, compute_metrics, step_metrics
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OPEN = os.path.join(REPO, "configs", "open_loop.toml")
@@ -378,7 +378,7 @@ def test_failed_run_metrics_cover_only_samples_before_k_fail():
     assert float(m["control_peak_pct"]) == pytest.approx(20.0)
     assert float(m["travel_max"]) == pytest.approx(0.01)
     assert float(m["rise_time_s"]) == pytest.approx(0.0) and float(m["overshoot_pct"]) == 0.0
-    rise, over, sse = av.metrics.step_metrics(jnp.asarray(t), y, ref, n * Ts, 0.7, valid=jnp.arange(n) < 8)
+    rise, over, sse = step_metrics(jnp.asarray(t), y, ref, n * Ts, 0.7, valid=jnp.arange(n) < 8)
     assert math.isnan(float(rise[1])) and math.isnan(float(over[1])) and math.isnan(float(sse[1]))
     assert float(over[0]) == 0.0
     # the same trajectory as an ok run counts everything
