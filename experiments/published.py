@@ -34,7 +34,6 @@ import os
 import re
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-README = os.path.join(ROOT, "README.md")
 _BLOCK = re.compile(r"<!-- reproduce:(\w+) -->\n(?:(.*?)\n)?<!-- /reproduce:\1 -->", re.S)
 # a number that is not part of a name (`n_sub1`, `x2`, `Lf^4` stay words; `1.6x` is a number)
 _NUM = re.compile(r"(?<![\w^])(?<!\d\.)[-+]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?(?!\d)")

@@ -58,7 +58,8 @@ from experiments import published
 
 class _Cli:
     """`avss_jax.cli`, imported on first use: the sections rendered from committed files
-    (`FILE_SECTIONS`) and the README helpers need neither JAX nor the package."""
+    (`FILE_SECTIONS`) and the block helpers (`experiments/published.py`) need neither JAX nor the
+    package."""
 
     def __getattr__(self, name):
         from avss_jax import cli as _cli
@@ -905,8 +906,8 @@ def _cell(v) -> str:
 def section_perf(out: str, results: dict, path: str = BENCH_RESULTS) -> str:
     """The Performance block: every row and target of `benchmarks/results.json` (written by
     `python -m benchmarks.run`), with the machine, date and load it records. Timings depend on the
-    machine, so nothing is re-measured here; `tests/test_reproduce.py` checks that the README's
-    block equals the rendering of the committed file."""
+    machine, so nothing is re-measured here; `tests/test_reproduce.py` checks that the published
+    block (docs/performance.md) equals the rendering of the committed file."""
     with open(path) as f:
         r = json.load(f)
     m, v = r.get("machine", {}), r.get("versions", {})
@@ -1079,11 +1080,6 @@ def run(out: str, only=SECTIONS) -> dict[str, str]:
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(results, f, indent=2)
     return blocks
-
-
-def readme_blocks(text: str) -> dict[str, str]:
-    """The generated blocks of one Markdown text, `{name: markdown}`."""
-    return {m.group(1): m.group(2) or "" for m in published._BLOCK.finditer(text)}
 
 
 def main(argv=None) -> int:

@@ -131,9 +131,10 @@ def main(argv: list[str] | None = None) -> int:
 
     Sets up the process it runs in (`avss_jax._runtime`): the instruction set and small-loop
     threshold in `XLA_FLAGS` when JAX's backend has not started yet, and float64
-    (`jax_enable_x64`), which the results need. Called from Python, it leaves the devices, the
-    compilation cache and the signal handlers to its caller (the `avss` command's entry point,
-    `avss_jax._entry.main`, sets them).
+    (`jax_enable_x64`), which the results need; as the `avss` command it also switches the
+    compilation cache on. Called from Python, it leaves the devices, the compilation cache and
+    the signal handlers to its caller (the `avss` command's entry point, `avss_jax._entry.main`,
+    sets the devices and the handlers).
 
     A finished `avss run` process (the command itself, `argv` from its command line) ends at
     once after the `atexit` handlers: the interpreter's teardown of JAX's objects and modules was

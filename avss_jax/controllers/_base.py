@@ -104,8 +104,8 @@ class BuildContext:
     - `u_max`: `plant.u_max`, the input limit of a controller that does not set its own;
     - `Ts`: the loop's sample time `sim.Ts` (s);
     - `load(kind, key, path)`: reads a model file (`kind` "nniol" or "lie") and returns
-      `(model, Ts_model)`, raising `ConfigError` naming `key`. The CLI edge supplies it
-      (`avss_jax.nn.model_files.load`); the core does no file I/O.
+      `(model, Ts_model)`, raising `ConfigError` naming `key`. `avss_jax.config.build` passes
+      `avss_jax.nn.model_files.load` unless given another; the controllers open no file.
     """
 
     model: PlantParams

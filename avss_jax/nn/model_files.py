@@ -1,4 +1,4 @@
-"""Model files of the NN controllers, read for a config (the edge's only file I/O for
+"""Model files of the NN controllers, read for a config (the package's only file reading for
 controllers; `avss_jax.controllers` never opens a file).
 
 `load(kind, key, path)` is the `BuildContext.load` that `avss_jax.config.build` passes to the

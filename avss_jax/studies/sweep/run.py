@@ -13,10 +13,9 @@ N processes joined by `jax.distributed` (see `avss_jax.cli.sweep`): `jax.devices
 global device list, the mesh spans every process, inputs are built with
 `jax.make_array_from_callback` (each process supplies its own shards of the same deterministic
 scenario table) and results are gathered with `multihost_utils.process_allgather` (gloo on CPU).
-Only process 0 writes files. From Python, call `jax.distributed.initialize()` *before*
-`import avss_jax`: the import creates arrays (Module defaults), which starts a JAX backend, and
-`initialize` must come before any backend. Tested with 2 processes on one machine
-(`tests/test_sweep_processes.py`); not on several hosts or on GPUs.
+Only process 0 writes files. From Python, call `jax.distributed.initialize()` before any JAX
+computation (`import avss_jax` starts no backend; building a scenario does). Tested with 2
+processes on one machine (`tests/test_sweep_processes.py`); not on several hosts or on GPUs.
 """
 
 from __future__ import annotations
