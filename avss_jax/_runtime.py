@@ -1,37 +1,39 @@
 """Process set-up of the `avss` command: XLA's CPU instruction set and small-loop compilation,
 every core as a host device, float64, and JAX's persistent compilation cache. Edge code, called
 by the command's entry point (`avss_jax/_entry.py: main`, which is also `python -m avss_jax.cli`)
-before JAX's backend starts, by `cli.main`, and by the tests' `conftest.py`. `import avss_jax`
-calls none of it: a Python user's process is theirs (the package docstring says what to set).
+before JAX's backend starts, by `cli.main`, by the tests' `conftest.py` and by the `experiments`
+and `benchmarks` packages (their `__init__.py`). `import avss_jax` calls none of it: a Python
+user's process is theirs (the package docstring says what to set).
 Standard library only at import.
 
 - **Instruction set.** XLA compiles for the host's CPU (native: AVX2+FMA, AVX-512, ...), the
-  default. The closed loops through the eq (5) bump are chaotic (README, "Chaos"): a last-bit
-  difference in the compiled arithmetic moves a nominal metric by up to its ensemble spread, so
-  AVX2+FMA and AVX-512 machines give different draws of the same metric (measured: `fbl_fast`
-  overshoot 3.32 % on one machine, 8.03 % on an AVX2 machine, 3.47 % capped at AVX and 2.79 %
-  at SSE4.2, same code). `AVSS_XLA_ISA=SSE4_2` caps XLA's CPU code generation
-  (`--xla_cpu_max_isa=SSE4_2`) at an instruction set that every x86-64 CPU of the last 15 years
-  has and that has no fused multiply-add, so the same code gives the same bits on any of them
-  (the README's reference numbers are computed so); `AVSS_XLA_ISA=AVX` (or another of `ISAS`)
-  caps at that set. Native is faster for batches (measured: `avss sweep
-  configs/sweep_mass.toml` 19.7 s native, 20.5 s at SSE4.2, compile included). An
+  default; the published result blocks are computed so. The closed loops through the eq (5)
+  bump are chaotic (docs/model.md#chaos): a last-bit difference in the compiled arithmetic moves
+  a nominal metric by up to its ensemble spread, so machines with different instruction sets
+  (with and without fused multiply-add, AVX2 against AVX-512) give different draws of the same
+  metric. `AVSS_XLA_ISA=SSE4_2` caps XLA's CPU code generation (`--xla_cpu_max_isa=SSE4_2`) at
+  an instruction set that every x86-64 CPU of the last 15 years has and that has no fused
+  multiply-add, so the same code gives the same bits on any of them; `AVSS_XLA_ISA=AVX` (or
+  another of `ISAS`) caps at that set (docs/getting-started.md#cpu-instruction-set). Native is
+  faster for batches: capped at SSE4.2, LLVM leaves each f64 `sqrt` of the batched loops a
+  scalar call per lane, while natively it vectorises them at the host's width
+  (docs/performance.md#design). The cap is applied by `configure_xla` when
+  one of the callers above sets up its process, never by `import avss_jax`. An
   `--xla_cpu_max_isa` already in `XLA_FLAGS` wins; a cap is not applied on other architectures
   (ARM results are their own); a value that is neither `native` nor one of `ISAS` is a user
   error of the command (one line, exit 2).
 
 - **Small loops in one function.** XLA's CPU runtime launches each kernel of a `while` body once
-  per iteration (~70-80 ns each, ~25 kernels per sample of a closed loop), so a single
-  5000-sample trajectory cost ~10 ms of launches against ~1 ms of arithmetic in a hand-written
-  Numba loop. XLA compiles a `while` whose body accesses fewer bytes per iteration than
-  `xla_cpu_small_while_loop_byte_threshold` (default 1024) into one function instead, with no
-  launch per kernel; `configure_loops` raises that threshold to `LOOP_BYTES` (1 MiB: one
-  trajectory, an ensemble, a small sweep chunk; not a large batch, whose kernels are long enough
-  to pay their launch and which keeps the runtime's scheduling). Measured
-  (`benchmarks/bench_numba.py`): one PID trajectory 11.5 -> 2.5 ms, one FBL trajectory 22 ->
-  3.1 ms, every output bit the same (the arithmetic is unchanged). A threshold already in
-  `XLA_FLAGS` wins (`--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024`
-  restores XLA's).
+  per iteration (~25 kernels per sample of a closed loop), so for a single trajectory the
+  launches cost far more than the arithmetic of a 6-state step. XLA compiles a `while` whose
+  body accesses fewer bytes per iteration than `xla_cpu_small_while_loop_byte_threshold`
+  (default 1024) into one function instead, with no launch per kernel; `configure_loops` raises
+  that threshold to `LOOP_BYTES` (1 MiB: one trajectory, an ensemble, a small sweep chunk; not a
+  large batch, whose kernels are long enough to pay their launch and which keeps the runtime's
+  scheduling). One trajectory then runs without the per-kernel launches
+  (`benchmarks/bench_numba.py` times it), every output bit the same (the arithmetic is
+  unchanged). A threshold already in `XLA_FLAGS` wins
+  (`--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024` restores XLA's).
 
 - **Host devices (the command only).** The XLA CPU backend is one device unless
   `--xla_force_host_platform_device_count` says otherwise, and the flag is read once, when the
@@ -106,8 +108,8 @@ def jax_running() -> bool:
 def configure_xla(devices: bool = False) -> None:
     """`configure_isa` and `configure_loops`, and with `devices` `configure_devices`: the
     `XLA_FLAGS` of this process, before its JAX backend starts. Once per process (later calls do
-    nothing). Called by the command's entry point (`devices=True`), by `cli.main` and by the
-    tests' `conftest.py`."""
+    nothing). Called by the command's entry point (`devices=True`), by `cli.main`, by the
+    tests' `conftest.py` and by `experiments/__init__.py` and `benchmarks/__init__.py`."""
     if STATE.get("xla"):
         return
     STATE["xla"] = True

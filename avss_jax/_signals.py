@@ -20,10 +20,10 @@ SIGHUP met the same fate. So the command's handlers never raise:
   two renames that swap an output folder in) block the signals (`pthread_sigmask`, in
   `cli.common`); a signal that arrives then is acted on when they are done.
 
-A signal during the work therefore gives what it gave before (exit 130 or 128 + N, the temporary
-folder removed, an earlier output folder untouched), and the same during start-up. Only the
-interpreter's own start-up, before `main` runs (a few tens of ms), keeps Python's default
-behaviour. `cli.main([...])` called from Python (no `install`) keeps raising
+A signal during the work therefore ends the command the same way wherever it arrives (exit 130
+or 128 + N, the temporary folder removed, an earlier output folder untouched), and so does one
+during start-up. Only the interpreter's own start-up, before `main` runs and installs the
+handlers, keeps Python's default behaviour. `cli.main([...])` called from Python (no `install`) keeps raising
 `KeyboardInterrupt` / `Terminated`, for its caller to handle.
 """
 

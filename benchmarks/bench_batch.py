@@ -56,7 +56,7 @@ def _child(n_dev: int, plan: dict) -> dict:
 
 
 def run(quick: bool = True) -> dict:
-    sizes = [1, 16, 256, 1024, 4096, 16384]  # 1024: the README's vmapped-batch figure
+    sizes = [1, 16, 256, 1024, 4096, 16384]  # 1024: a `b/*` row of docs/performance.md#benchmarks
     # Quick mode skips the sizes that cost mostly compile time (each size is its own compile).
     plan = (
         {"pid": sizes, "fbl": sizes}

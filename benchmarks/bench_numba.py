@@ -8,7 +8,7 @@ run the default loop: 5 s, Ts = 1 ms, one RK4 step per sample, the exact plant, 
 the FBL with the fast poles of `bench_trajectory`.
 
 Everything runs in a child process that sees every core, one per XLA instruction-set setting
-(`child`: avss_jax's default SSE4.2 cap, and `AVSS_XLA_ISA=native`): JAX with
+(`child`: the SSE4.2 cap, `AVSS_XLA_ISA=SSE4_2`, and avss_jax's native default): JAX with
 `--xla_force_host_platform_device_count = os.cpu_count()` host devices (the batch sharded over
 them), Numba with its default thread pool (one thread per core). Each timing is a median over
 interleaved repeats (JAX, Numba, JAX, Numba, ...), and each ratio a ratio of those medians, so
@@ -146,9 +146,9 @@ ISAS = ("sse4_2", "native")  # the child's XLA CPU instruction set: capped, or t
 def child(quick: bool, isa: str = "sse4_2", full_paths: bool = True) -> dict:
     """One child process. `isa`: `"sse4_2"` (`AVSS_XLA_ISA=SSE4_2`: XLA's CPU code capped at
     SSE4.2, no FMA, the same bits on every x86-64 machine), or `"native"` (the default: XLA
-    compiles for this CPU, as Numba always does). The setting acts
-    when avss_jax is imported, so each needs its own process (`benchmarks.isa_env`). `full_paths`: also time
-    `vmap(simulate)`."""
+    compiles for this CPU, as Numba always does). The setting acts when the child sets up XLA
+    before its JAX backend starts (importing `benchmarks` calls `_runtime.configure_xla`), so each
+    needs its own process (`benchmarks.isa_env`). `full_paths`: also time `vmap(simulate)`."""
     return run_child(_CHILD, json.dumps(quick), json.dumps(full_paths), env=isa_env(isa))
 
 

@@ -13,7 +13,7 @@ package adds to JAX's import, and is in no ratio):
   (target <= 2);
 - `paper_over_open_loop`: warm `avss run configs/paper.toml` / warm open loop (target <= 2), for
   the config as shipped (its `[ensemble]` runs 8 perturbed members per controller) and with
-  `--ensemble 0` (one run per controller, what the issue's figure measured). The target is
+  `--ensemble 0` (one run per controller). The target is
   quoted on `--ensemble 0`; both are reported.
 - `open_loop_no_cache`: the open loop with `AVSS_JAX_CACHE=0` (every run compiles).
 """

@@ -1,10 +1,10 @@
 """Why the batch loop's speed depends on XLA's CPU instruction set: the profile behind
-the README's "Batch 4096" line.
+the `isa/*` rows of docs/performance.md#benchmarks (explained in docs/performance.md#design).
 
     python -m benchmarks.profile_isa [pid|fbl|both] [B]
 
-For each setting, avss_jax's default (XLA's CPU code capped at SSE4.2, `_runtime`) and
-`AVSS_XLA_ISA=native`, one child process (every core a host device and a Numba thread, as in
+For each setting, the SSE4.2 cap (`AVSS_XLA_ISA=SSE4_2`, `_runtime`) and avss_jax's native
+default (XLA compiles for this CPU), one child process (every core a host device and a Numba thread, as in
 `bench_numba`) compiles `batch_loop.batch_metrics` for B sprung masses (default 4096, the
 benchmark's 5 s loop, every parameter traced) with XLA's LLVM IR dumped, and reports:
 

@@ -1,4 +1,4 @@
-"""Per-kernel profile of the vmapped closed loop (the profile behind the README's "gaps").
+"""Per-kernel profile of the vmapped closed loop (the profile behind docs/performance.md#design).
 
     XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true python -m benchmarks.profile_loop pid 1024 [batch]
 

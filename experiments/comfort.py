@@ -1,7 +1,7 @@
 """Ride comfort and road holding against the passive baseline:
-`python -m experiments.comfort` prints the README's comfort table (configs/comfort.toml on the
-eq (5) bump, configs/comfort_iso.toml on ISO 8608 class C at 20 m/s) and the valve budget that
-limits every controller of this actuator on the ISO road."""
+`python -m experiments.comfort` prints the comfort block of docs/reproducing.md#comfort
+(configs/comfort.toml on the eq (5) bump, configs/comfort_iso.toml on ISO 8608 class C at 20 m/s)
+and the valve budget that limits every controller of this actuator on the ISO road."""
 
 from __future__ import annotations
 

@@ -79,7 +79,8 @@ def run(config: str = DEFAULT_CONFIG, seeds: int = 5, log=None) -> dict:
 
 
 def markdown(r: dict) -> str:
-    """The README block: the tuner's row, then one row per random-search seed."""
+    """The `tunerandom` block of docs/reproducing.md#tuning: the tuner's row, then one row per
+    random-search seed."""
     tu = r["tuner"]
     lines = [
         f"`{r['config']}`; budget {r['budget']} validated iterates each.",

@@ -171,7 +171,7 @@ def test_fbl_has_exactly_the_designed_error_dynamics():
     springs out of balance) and check e(t) against the designed 4th-order linear ODE. The
     sampled (ZOH) loop converges to the continuous design at first order in Ts: the stated
     tolerance is 5 % of the peak error at Ts = 0.1 ms and 1.5 % at Ts = 0.03 ms (at Ts = 1 ms
-    it is ~40 %: the 61 Hz hydraulic mode moves Lf^4 h within one sample; README).
+    it is ~40 %: the 61 Hz hydraulic mode moves Lf^4 h within one sample; docs/model.md#sampled-fbl).
     """
     from scipy.linalg import expm
 

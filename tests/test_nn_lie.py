@@ -34,7 +34,8 @@ def test_fit_against_autodiff_lie_derivatives(scen):
     """Held-out states (the exact FBL through a bump the networks never saw, V = 27 m/s,
     a = 9 cm): the relative fits are those recorded at training (models/lie/model.json), stated
     here as measured: Lf^4 h is not fitted (1 - NRMSE < 0: the damper's sqrt|v| spikes dominate
-    its variance, README), Lg Lf^3 h to 1 - NRMSE ~ 0.7 with a median relative error of ~5 %."""
+    its variance, docs/identification.md#lie-networks), Lg Lf^3 h to 1 - NRMSE ~ 0.7 with a
+    median relative error of ~5 %."""
     from avss_jax.studies.lie_data import closed_loop_states
 
     nets = load_lie(MODEL)
@@ -45,7 +46,8 @@ def test_fit_against_autodiff_lie_derivatives(scen):
     L, G = lie_targets(X, scen.model)
     fit = fit_report(nets, X, np.asarray(L[:, 4]), np.asarray(G))
     assert fit["g_median_rel"] < 0.2 and fit["g_fit"] > 0.3, fit
-    assert fit["f_fit"] < 0.5, fit  # the stated failure, pinned: a future fit that passes updates README
+    # the stated failure, pinned: a fit that passes updates docs/identification.md#lie-networks
+    assert fit["f_fit"] < 0.5, fit
     with open(os.path.join(MODEL, "model.json")) as f:
         recorded = json.load(f)["config"]["held_out_fit"]
     assert recorded["g_median_rel"] < 0.2 and recorded["f_fit"] < 0.5
@@ -55,7 +57,7 @@ def test_vmap_equals_loop(scen):
     """The control law vmapped over states and references equals a loop of single calls (1e-12),
     and a short closed-loop batch over the plant mass equals single runs (50 ms, before the loop
     saturates: this network pair saturates the valve within a few ms of a step, and from there the
-    loop is chaotic and batched and single runs part at rounding level, README)."""
+    loop is chaotic and batched and single runs part at rounding level, docs/model.md#chaos)."""
     from avss_jax.controllers import Measurement
 
     ctrl = scen.controllers["nn"]

@@ -120,7 +120,7 @@ def _meets(m: dict) -> None:
     assert s["J_worst"] < before["tuning"]["J_worst"]
     # the validation runs (the nominal twice, + 32 perturbed by 1e-9): at least 90 % meet the
     # requirements (measured: 32-34 of 34 from these starts; the post-bump overshoot has a tail of a
-    # few per cent of draws above 5 % that no pole set here removes, README "Each meets")
+    # few per cent of draws above 5 % that no pole set here removes, docs/reproducing.md#ensembles)
     v = after["validation"]
     assert v["n"] == 34 and v["n_meet"] >= 0.9 * v["n"], v
 

@@ -33,7 +33,7 @@ from avss_jax.studies import sweep as S
 from avss_jax.studies.sweep.plan import _partition
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ROW_RTOL = 1e-9  # the issue's bound: a sweep row equals the single run within 1e-9 relative
+ROW_RTOL = 1e-9  # the bound: a sweep row equals the single run within 1e-9 relative
 
 # The test sweep: a PID and an exact FBL with its guards off (`saturate = false`, `g_floor = 0`),
 # under bumps up to an extreme 3 m, sprung mass 250 / 450 kg (the FBL design model follows
@@ -114,7 +114,7 @@ def test_every_row_equals_its_single_run(ref, singles):
 
 
 def test_rows_equal_avss_run_with_set(ref, tmp_path):
-    """The issue's check, literally: `avss run CONFIG --set k=v ...` of a sampled scenario gives
+    """`avss run CONFIG --set k=v ...` of a sampled scenario gives
     the same metrics.json as its rows of sweep.csv (a diverging scenario included)."""
     cfg_path, out = ref
     rows = read_csv(out / "sweep.csv")

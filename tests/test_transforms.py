@@ -17,8 +17,9 @@ from avss_jax.model.poles import to_arrays
 SIM = av.Simulator()
 REF = av.StepSequence()
 # Small steps and bumps: the closed loop stays out of saturation. Saturated runs through the
-# full bump are chaotic (a 1e-14 relative change of ms moves the travel by ~0.6 mm, README), so
-# vmap-vs-loop equality to round-off is only meaningful in the well-conditioned regime.
+# full bump are chaotic (a 1e-14 relative change of ms moves the travel by millimetres,
+# docs/model.md#chaos), so vmap-vs-loop equality to round-off is only meaningful in the
+# well-conditioned regime.
 SMALL_REF = av.StepSequence(levels=(0.002, -0.002, 0.0))
 
 

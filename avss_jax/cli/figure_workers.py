@@ -1,8 +1,8 @@
 """`avss run`'s figures drawn in worker processes, so that a command answers in seconds.
 
-Matplotlib takes ~0.6 s to import and ~0.06 s per axes to draw: the paper config's twelve figures
-were 1.4 s of a 5 s warm `avss run configs/paper.toml --ensemble 0` on the 2-core machine of
-`benchmarks/results.json`. `FigureWorkers(n)` starts `n` Python processes; each imports
+Importing matplotlib and drawing each axes are a large share of a warm `avss run` of a config
+with many figures (the paper config's twelve) when the command's own process does them after the
+computation. `FigureWorkers(n)` starts `n` Python processes; each imports
 `avss_jax.cli.plotting` (matplotlib and NumPy, not JAX: `avss_jax` and `avss_jax.cli` import the
 standard library only) while the command computes. The
 command `submit`s each controller's figure as soon as that controller has run, so the drawing
@@ -13,10 +13,10 @@ command, named by the worker's last line of stderr; `close()` ends the workers (
 failed before its figures).
 
 Used by the `avss` command (`_runtime.is_cli()`) when a run has at least `MIN_AXES` axes: a
-worker costs ~0.7 s of CPU to start, which on the 2-core machine made the open loop's four
-figures (five axes) 0.3 s slower and the paper's twelve (21 axes) faster. Smaller runs draw in
-the command's process, with matplotlib imported by a thread beside the JAX work, and so does
-`cli.main([...])` called from Python.
+worker's start (a fresh interpreter importing matplotlib) costs more CPU than drawing a few axes
+in the command's process, so workers pay off for the paper's twelve figures (21 axes), not for
+the open loop's four (five axes). Smaller runs draw in the command's process, with matplotlib
+imported by a thread beside the JAX work, and so does `cli.main([...])` called from Python.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """FBL of travel with a skyhook term on the car's vertical momentum.
 
 Exact FBL of the travel `y` (eqs (19)-(42)) leaves zero dynamics that are the whole car bouncing on
-its tyre, `(ms + mu) x1'' = -kt (x1 + y)`, undamped (README). This controller linearises the
+its tyre, `(ms + mu) x1'' = -kt (x1 + y)`, undamped (docs/controllers.md#fbl). This controller linearises the
 output
 
     h(x) = y - sky * v_cm,    v_cm = (ms x3 + mu x4) / (ms + mu),

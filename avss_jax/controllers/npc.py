@@ -19,7 +19,7 @@ the loop settles a few per cent off the reference. Only `u(j)` is applied (reced
 
 Unlike NNFBL (`avss_jax.controllers.nnfbl`) the law never inverts the model, so it does not
 cancel the ZOH sampling zeros of the relative-degree-4 plant that lie outside the unit circle
-(README, "NNIOL identification and NNFBL").
+(docs/reproducing.md#identification).
 
 **Solver.** `n_iter` projected Levenberg-Marquardt (Gauss-Newton) passes on the stacked
 residual `[r - yhat - dhat; sqrt(rho) du]`, warm-started from the previous instant's solution

@@ -67,11 +67,12 @@ def _reciprocal(w: Array) -> Array:
 
     XLA rewrites `a / sqrt(b)` to `a * rsqrt(b)`, and its CPU code for an f64 `rsqrt` is a
     scalar call per element (`1 / sqrt`, the same bits) that LLVM cannot vectorise, so every
-    loop around it ran scalar (without it, the batch loop's kernels use AVX2 where
-    the instruction set allows it, `AVSS_XLA_ISA=native`; under the default SSE4.2 cap LLVM
-    still keeps their f64 `sqrt` scalar, `benchmarks/profile_isa.py`). The inner `abs` (an
-    identity for `w > 0`) hides the `sqrt` from that rewrite, the outer one the `1 / w` from
-    `(1 / a) / b -> 1 / (a b)`: the result has the bits of the `rsqrt` form."""
+    loop around it would run scalar (without it, the batch loop's kernels use AVX2 where the
+    instruction set allows it, as at the native default; under the SSE4.2 cap,
+    `AVSS_XLA_ISA=SSE4_2`, LLVM still keeps their f64 `sqrt` scalar,
+    `benchmarks/profile_isa.py`). The inner `abs` (an identity for `w > 0`) hides the `sqrt` from
+    that rewrite, the outer one the `1 / w` from `(1 / a) / b -> 1 / (a b)`: the result has the
+    bits of the `rsqrt` form."""
     return jnp.abs(1.0 / jnp.abs(w))
 
 
@@ -109,7 +110,7 @@ def smooth_sign(v: Array, eps: Array) -> Array:
     """`sgn(v)` for eps = 0, else `tanh(v / eps)`. A `lax.cond` on `eps > 0` rather than a
     `where` of both: the exact plant (eps = 0) then skips the `tanh`, once per vector-field call
     (a visible share of an exact-plant trajectory's time; the same bits). Under `vmap` over `eps`
-    it is a `select` of both, as the `where` was."""
+    it becomes a `select` of both branches, which computes the `tanh` as a `where` would."""
     safe = jnp.where(eps > 0, eps, 1.0)
     return jax.lax.cond(eps > 0, lambda: jnp.tanh(v / safe), lambda: jnp.sign(v))
 

@@ -6,9 +6,10 @@ The paper tracks a "desired suspension travel" with "transition points" but neve
 the valve limit makes more infeasible: with the valve held fully open from rest, 10-90 % of a
 4 cm travel change takes about 0.14 s, of 2 cm 0.08 s, so a 4 cm step cannot meet the 0.1 s rise
 time. The post-bump steps come late because the bump leaves the car bouncing on its tyre (the
-undamped zero dynamics of travel FBL, README); steps at 2.0-3.0 s are measured there too. Rise time, overshoot
-and steady-state error are measured on these steps. Exact FBL needs the reference's derivatives
-up to the 4th, eq (41), so state-feedback controllers pass the steps through `Prefilter`.
+undamped zero dynamics of travel FBL, docs/model.md#reference); steps at 2.0-3.0 s are measured
+there too. Rise time, overshoot and steady-state error are measured on these steps. Exact FBL
+needs the reference's derivatives up to the 4th, eq (41), so state-feedback controllers pass the
+steps through `Prefilter`.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ training data are made by `avss_jax.studies.lie_data`.
 target by its mean and std. `LieNetworks.lf4h` and `LieNetworks.lglf3h` take and return physical
 units.
 
-**What the networks can and cannot fit** (measured, README "NN control"): on the smoothed design
+**What the networks can and cannot fit** (docs/identification.md#lie-networks): on the smoothed design
 model, the variance of `Lf^4 h` over closed-loop states is dominated by the damper's
 `sgn(v) sqrt|v|` term, whose second and third derivatives grow like `|v|^(-3/2)`, `|v|^(-5/2)`
 inside the smoothing scale `eps_v = 1 mm/s` of relative velocity, against a velocity spread of

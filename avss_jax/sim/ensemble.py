@@ -1,6 +1,6 @@
 """Perturbation ensembles: how far a result moves under last-bit noise. Core: no I/O.
 
-The closed loops through the eq (5) bump saturate the valve and are chaotic (README, "Chaos"): a
+The closed loops through the eq (5) bump saturate the valve and are chaotic (docs/model.md#chaos): a
 last-bit change of one parameter moves the FBL travel by far more than rounding. The metric of a
 single run is then one draw from a distribution whose width is set by the loop, not by the parameter, and a
 "meets the requirements" decided by a few milliseconds of rise time may flip on another CPU or

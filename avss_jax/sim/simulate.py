@@ -72,7 +72,7 @@ class Simulator(eqx.Module):
     - `t_final` (s), `Ts` (s): horizon and controller sample time; `n_steps = round(t_final/Ts)`
       samples at `t_k = k Ts`, `k = 0 .. n_steps - 1`. Static (they set array shapes).
     - `solver`: a name in `SOLVERS`. Default `rk4` with `n_sub = 1` step per 1 ms sample,
-      chosen by measurement (README, `benchmarks/`): it is 4th order, stable for the 61 Hz
+      chosen by measurement (docs/model.md#simulator, `benchmarks/`): it is 4th order, stable for the 61 Hz
       hydraulic mode at this step (|h lambda| = 0.39), and its travel error against a converged
       adaptive solve is below 1e-6 m on the paper scenarios at the lowest cost per trajectory.
     - `adaptive`, `rtol`, `atol`: use one adaptive `diffeqsolve` per sample instead.
