@@ -3,10 +3,13 @@ value stays byte-equal), float64 off, no JAX backend, Python's own signal handle
 and `XLA_FLAGS` set afterwards still take effect. The entry points then refuse float32 with one
 line. Each case is a fresh interpreter (the backend starts once per process)."""
 
+import ast
 import json
 import os
 import subprocess
 import sys
+
+import avss_jax
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -102,3 +105,25 @@ print(json.dumps(out))
         assert msg is not None, f"{name} ran in float32"
         assert "\n" not in msg and "64-bit floats" in msg, (name, msg)
         assert 'call jax.config.update("jax_enable_x64", True)' in msg, (name, msg)
+
+
+def test_the_type_checking_imports_are_the_lazy_table():
+    """The `if TYPE_CHECKING:` imports (for editors and type checkers) name the same module for
+    every public name as the tables that `__getattr__` loads from, and cover `__all__`."""
+    with open(avss_jax.__file__) as f:
+        tree = ast.parse(f.read())
+    ifs = [n for n in tree.body if isinstance(n, ast.If)]
+    block = next(n for n in ifs if getattr(n.test, "id", "") == "TYPE_CHECKING")
+    assert block.body
+    seen = {}
+    for node in block.body:
+        for alias in node.names:
+            name = alias.asname or alias.name
+            module = "." + (node.module or "")
+            if name in avss_jax._MODULES:  # the module itself: `from .studies import tune as tune`
+                module = f".{node.module}.{alias.name}" if node.module else f".{alias.name}"
+            seen[name] = module
+    lazy = {k: v for k, v in avss_jax._EXPORTS.items() if v is not None}
+    lazy.update(avss_jax._MODULES)
+    assert seen == lazy
+    assert set(seen) | {"load_config"} == set(avss_jax.__all__)
