@@ -39,17 +39,7 @@ from .. import _signals
 COMMAND_NAMES = ("run", "identify", "sweep", "tune")
 
 # `cli.X` for the helpers of `cli.common`, loaded on first use (see `COMMAND_NAMES`).
-_COMMON = (
-    "AtomicDir",
-    "Terminated",
-    "UserError",
-    "_version",
-    "check_out",
-    "metrics_to_json",
-    "read_config",
-    "to_jsonable",
-    "write_toml",
-)
+_COMMON = ("UserError", "_version", "metrics_to_json", "read_config")
 
 
 def __getattr__(name: str):
