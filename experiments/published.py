@@ -17,9 +17,9 @@ compares a published block with a fresh rendering under the section's `Policy`:
   cell `x [min, max]` (a nominal run and its ensemble) overlaps the published one when both are
   widened by their own width. Other numbers there are one draw of the chaos and are not
   compared.
-- **free** (a tuner's path through a chaotic loop: the poles it stops at): nothing is compared;
-  the claims about it (meets the requirements, descends) are asserted on the run's
-  `results.json` by `tests/test_reproduce.py`.
+- **free** (where a tuner stops on a chaotic loop, its poles and iteration; which random-search
+  seeds find a feasible point): nothing is compared; the claims about them (meets the
+  requirements, descends) are asserted on the run's `results.json` by `tests/test_reproduce.py`.
 
 A policy names its chaotic and free parts by table column header, by a table row's first cell,
 or by a regular expression matched against a whole line.
