@@ -195,6 +195,6 @@ def test_readme_keeps_the_commands_ci_runs():
 
 
 def test_no_history_or_unreachable_references():
-    pattern = re.compile(r"issue [0-9]|session [0-9]|MODEL-NOTES|measured once|not regenerated", re.I)
+    pattern = re.compile(r"(issue|session) [0-9]|MODEL[-]NOTES|measured once|not regenerated", re.I)
     bad = [f"{_rel(p)}: {m.group(0)}" for p in TEXTS for m in pattern.finditer(_read(p))]
     assert not bad, bad
