@@ -18,7 +18,7 @@ sol, metrics = av.evaluate_jit(scen.plant, scen.road, scen.controllers["fbl_fast
 print(float(metrics["J"]), float(metrics["rise_time_s"]))
 ```
 
-The entry points (`simulate`, `evaluate`, `loop_metrics`, `batch_metrics`, `evaluate_members`,
+The entry points (`simulate`, `evaluate`, `evaluate_batch`, `evaluate_members`,
 `tune.tune`, `sweep.ChunkRunner`, the identification) raise a one-line `RuntimeError` saying
 so when float64 is off. The `avss` command (`avss_jax._entry.main`) sets float64, XLA's flags
 and the compilation cache itself, before JAX starts (`avss_jax._runtime`).
@@ -54,17 +54,17 @@ _EXPORTS = {
     "ISO8608": ".model.roads",
     "ISO8608Road": ".model.roads",
     # simulation and metrics
-    "Simulator": ".sim.simulate",
+    "Simulator": ".sim.simulator",
     "Solution": ".sim.simulate",
-    "Status": ".sim.simulate",
+    "Status": ".sim.simulator",
     "simulate": ".sim.simulate",
     "simulate_jit": ".sim.simulate",
     "evaluate": ".sim.experiment",
     "evaluate_jit": ".sim.experiment",
     "MetricSettings": ".sim.metrics",
     "compute_metrics": ".sim.metrics",
-    "loop_metrics": ".sim.batch_loop",
-    "batch_metrics": ".sim.batch_loop",
+    "evaluate_batch": ".sim.experiment",
+    "batch_axes": ".sim.experiment",
     # controllers
     "AbstractController": ".controllers",
     "Measurement": ".controllers",
@@ -171,20 +171,20 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .model.roads import Sine as Sine
     from .model.roads import Step as Step
     from .sim import ensemble as ensemble
-    from .sim.batch_loop import batch_metrics as batch_metrics
-    from .sim.batch_loop import loop_metrics as loop_metrics
     from .sim.ensemble import EnsembleSettings as EnsembleSettings
     from .sim.ensemble import evaluate_members as evaluate_members
     from .sim.ensemble import perturb as perturb
+    from .sim.experiment import batch_axes as batch_axes
     from .sim.experiment import evaluate as evaluate
+    from .sim.experiment import evaluate_batch as evaluate_batch
     from .sim.experiment import evaluate_jit as evaluate_jit
     from .sim.metrics import MetricSettings as MetricSettings
     from .sim.metrics import compute_metrics as compute_metrics
-    from .sim.simulate import Simulator as Simulator
     from .sim.simulate import Solution as Solution
-    from .sim.simulate import Status as Status
     from .sim.simulate import simulate as simulate
     from .sim.simulate import simulate_jit as simulate_jit
+    from .sim.simulator import Simulator as Simulator
+    from .sim.simulator import Status as Status
     from .studies import identification as identification
     from .studies import sweep as sweep
     from .studies import tune as tune

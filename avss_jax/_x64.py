@@ -4,7 +4,7 @@ The plant's states span ~16 orders of magnitude (travel in millimetres, pressure
 spool in micrometres): in float32 the travel loses millimetres and the closed loops through the
 bump move by more than their ensemble spread. JAX computes in float32 unless
 `jax_enable_x64` is set, and `import avss_jax` does not set it (it changes nothing in the
-process), so the public entry points (`simulate`, `evaluate`, `loop_metrics`, `batch_metrics`,
+process), so the public entry points (`simulate`, `evaluate`, `evaluate_batch`,
 `evaluate_members`, `tune.tune`, `sweep.ChunkRunner`, the identification) call `require_x64`
 first, in Python, outside any compiled loop. The `avss` command and the tests switch float64 on
 themselves (`avss_jax._runtime.enable_x64`).

@@ -563,7 +563,7 @@ SECTION_TEXT = {
     "(`avss_jax.model.params.PlantParams`). `[model]` takes the same keys, every one optional: it overrides, "
     "key by key, the controllers' design model, which is otherwise `[plant]` with the smoothing of "
     "`PlantParams.smoothed()` (set `model.ms` to study a mismatched model).",
-    "sim": "The closed-loop run (`avss_jax.sim.simulate.Simulator`).",
+    "sim": "The closed-loop run (`avss_jax.sim.simulator.Simulator`).",
     "metrics": "J's normalisers and the paper's requirements (`avss_jax.sim.metrics.MetricSettings`).",
     "ensemble": "Perturbation ensembles (`avss_jax.sim.ensemble.EnsembleSettings`; `avss run --ensemble N`).",
     "reference": 'The desired travel; `kind = "steps"` is the only kind (and the default).',
@@ -705,7 +705,7 @@ def _cli_page(parser) -> str:
 API_GROUPS = [
     ("Configs", ("", "config")),
     ("Plant, roads and references", ("params", "plant", "roads", "reference")),
-    ("Simulation and metrics", ("simulate", "experiment", "metrics", "batch_loop")),
+    ("Simulation and metrics", ("simulate", "experiment", "loop", "online", "metrics")),
     ("Controllers", ("controllers",)),
     ("Ensembles, sweeps, tuning, identification", ("ensemble", "sweep", "tune", "identification")),
 ]

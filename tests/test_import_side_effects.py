@@ -88,7 +88,7 @@ calls = {
     "simulate": lambda: av.simulate(p, road, av.PID(), ref, sim),
     "simulate_jit": lambda: av.simulate_jit(p, road, av.PID(), ref, sim),
     "evaluate": lambda: av.evaluate(p, road, av.PID(), ref, sim, av.MetricSettings()),
-    "loop_metrics": lambda: av.loop_metrics(p, road, av.PID(), ref, sim, av.MetricSettings()),
+    "evaluate_batch": lambda: av.evaluate_batch(p, road, av.PID(), ref, sim, av.MetricSettings(), batch=2),
     "tune.tune": lambda: tune.tune(None, [0.0]),
 }
 out = {}

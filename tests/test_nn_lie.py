@@ -17,7 +17,8 @@ from avss_jax.config import build, resolve
 from avss_jax.model.reference import StepSequence
 from avss_jax.nn.model_io_lie import ModelFileError, load_lie, save_lie
 from avss_jax.nn.nn_lie import fit_report
-from avss_jax.sim.simulate import Simulator, simulate
+from avss_jax.sim.simulate import simulate
+from avss_jax.sim.simulator import Simulator
 from avss_jax.studies.lie_data import lie_targets
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -18,7 +18,8 @@ from avss_jax.controllers import Measurement
 from avss_jax.controllers.npc import one_step
 from avss_jax.model.params import PlantParams
 from avss_jax.model.reference import StepSequence
-from avss_jax.sim.simulate import Simulator, simulate
+from avss_jax.sim.simulate import simulate
+from avss_jax.sim.simulator import Simulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODEL = os.path.join(ROOT, "models", "rich")

@@ -76,7 +76,7 @@ def test_a_new_module_field_is_sweepable(plus, tmp_path):
 
 def test_schema_types_come_from_annotations():
     from avss_jax.controllers.fbl import FBLConfig
-    from avss_jax.sim.simulate import Simulator
+    from avss_jax.sim.simulator import Simulator
 
     keys = schema.keys_of(Simulator)
     assert "max_steps" not in keys  # metadata config=False: not user input

@@ -28,7 +28,7 @@ from helpers import assert_tables_equal
 from avss_jax import cli
 from avss_jax.config import build, resolve
 from avss_jax.sim.experiment import evaluate_jit
-from avss_jax.sim.simulate import STATUS_NAMES
+from avss_jax.sim.simulator import STATUS_NAMES
 from avss_jax.studies import sweep as S
 from avss_jax.studies.sweep.plan import _partition
 

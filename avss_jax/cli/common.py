@@ -22,7 +22,7 @@ import tomli_w
 from .. import _signals
 from ..config import absolutize_paths, apply_set, resolve_build
 from ..model.schema import ConfigError, esc
-from ..sim.simulate import STATUS_NAMES
+from ..sim.simulator import STATUS_NAMES
 
 
 class UserError(Exception):

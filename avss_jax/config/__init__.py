@@ -45,7 +45,7 @@ from ..model.schema import ConfigError, construct, esc, keys_of, read, show
 from ..nn.model_files import load as load_model_file
 from ..sim.ensemble import EnsembleSettings
 from ..sim.metrics import MetricSettings
-from ..sim.simulate import Simulator
+from ..sim.simulator import Simulator
 
 __all__ = ["ConfigError", "Scenario", "resolve", "resolve_build", "build", "apply_set", "absolutize_paths"]
 

@@ -110,8 +110,11 @@ def smooth_sign(v: Array, eps: Array) -> Array:
     """`sgn(v)` for eps = 0, else `tanh(v / eps)`. A `lax.cond` on `eps > 0` rather than a
     `where` of both: the exact plant (eps = 0) then skips the `tanh`, once per vector-field call
     (a visible share of an exact-plant trajectory's time; the same bits). Under `vmap` over `eps`
-    it becomes a `select` of both branches, which computes the `tanh` as a `where` would."""
+    it becomes a `select` of both branches, which computes the `tanh` as a `where` would; so it is
+    for an `eps` with one value per scenario of a component-major batch."""
     safe = jnp.where(eps > 0, eps, 1.0)
+    if jnp.ndim(eps) > 0:
+        return jnp.where(eps > 0, jnp.tanh(v / safe), jnp.sign(v))
     return jax.lax.cond(eps > 0, lambda: jnp.tanh(v / safe), lambda: jnp.sign(v))
 
 

@@ -30,8 +30,10 @@ from .._x64 import require_x64
 from ..model.params import ParameterError, PlantParams
 from ..model.reference import StepSequence
 from ..model.roads import AbstractRoad
-from .metrics import MetricSettings, compute_metrics
-from .simulate import Simulator, simulate
+from .experiment import batch_axes, evaluate_batch
+from .loop import no_axes
+from .metrics import MetricSettings
+from .simulator import Simulator
 
 MAX_ENSEMBLE = 1024  # members of `[ensemble]`: one vmapped batch per controller
 
@@ -85,16 +87,12 @@ def perturb(
     return plants, x0
 
 
-def _evaluate(plant, x0, road, controller, reference, sim, settings):
-    sol = simulate(plant, road, controller, reference, sim, x0)
-    return compute_metrics(sol, plant, reference, settings, sim.n_steps * sim.Ts)
-
-
 def members_metrics(plants, x0, road, controller, reference, sim, settings) -> dict[str, Array]:
-    """`evaluate_members`, not jitted (`avss run` compiles it through `cli.programs`)."""
-    return eqx.filter_vmap(_evaluate, in_axes=(0, 0, None, None, None, None, None))(
-        plants, x0, road, controller, reference, sim, settings
-    )
+    """`evaluate_members`, not jitted (`avss run` compiles it through `cli.programs`): one
+    component-major batch (`evaluate_batch`) over the members' plants and initial states."""
+    n = int(jnp.shape(x0)[0])
+    axes = (batch_axes(plants, lambda p: p), no_axes(road), no_axes(controller), no_axes(reference))
+    return evaluate_batch(plants, road, controller, reference, sim, settings, x0, batch=n, axes=axes)
 
 
 _evaluate_members = eqx.filter_jit(members_metrics)

@@ -12,7 +12,8 @@ Conventions (stated once, used everywhere):
   1.25-1.5 s, not on it: the bump's travel excursion is a disturbance, measured by `travel_max`
   and J, not an overshoot): rise time 10-90 % of the step, overshoot past the new level as % of
   the step size, and steady-state error as % of the step size, from the mean of the last 10 % of
-  the window. The headline value is the worst step. A step that never reaches 90 % has an
+  the window (NaN for a step whose window a failure cut short). The headline value is the worst
+  step. A step that never reaches 90 % has an
   infinite rise time.
 - **Requirements** (Section 3): rise time <= 0.1 s and overshoot <= 5 %.
 - **Settling** (`settle_dev`, m): the largest `|y - r|` from `settle_delay` (default 1 s) after the
@@ -52,7 +53,7 @@ from ..model.comfort import weighted_rms
 from ..model.params import PlantParams, _f, check_positive
 from ..model.plant import outputs
 from ..model.reference import StepSequence
-from .simulate import Status
+from .simulator import Status
 
 
 class MetricSettings(eqx.Module):
@@ -78,17 +79,19 @@ def performance_index(t, y, y_ref, u, y_max, u_max) -> Float[Array, ""]:
     return jnp.mean(((y - y_ref) / y_max) ** 2 + (u / u_max) ** 2)
 
 
-def step_windows(reference: StepSequence, t_final: float, step_window=jnp.inf):
+def step_windows(times, levels, t_final: float, step_window=jnp.inf):
     """The window of each reference step (module docstring): from the step to the next one, the
-    end, or `step_window` seconds after it, whichever comes first. Used by `step_metrics` and by
-    the tuner's smooth surrogates, so both judge the same samples.
+    end, or `step_window` seconds after it, whichever comes first. Used by `step_metrics`, by the
+    loop's online metrics and by the tuner's smooth surrogates, so all judge the same samples.
 
-    **Returns:** `(starts, ends, previous levels, levels)`, one entry per step.
+    **Arguments:** `times`, `levels`: a `StepSequence`'s, the steps along axis 0 (trailing axes
+    broadcast against `step_window`); `t_final`: the horizon (s).
+
+    **Returns:** `(starts, ends, previous levels, levels)`, one entry per step along axis 0.
     """
-    times, levels = reference.times, reference.levels
-    prev = jnp.concatenate([jnp.zeros(1, levels.dtype), levels[:-1]])
-    ends = jnp.minimum(jnp.concatenate([times[1:], jnp.full(1, t_final)]), times + step_window)
-    return times, ends, prev, levels
+    prev = jnp.concatenate([jnp.zeros_like(levels[:1]), levels[:-1]])
+    ends = jnp.minimum(jnp.concatenate([times[1:], jnp.full_like(times[:1], t_final)]), times + step_window)
+    return jnp.broadcast_arrays(times, ends, prev, levels)
 
 
 def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.inf, *, valid=None):
@@ -101,13 +104,14 @@ def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.
     horizon, or without a valid sample in its window).
     """
     valid = jnp.ones(jnp.shape(t), bool) if valid is None else valid
-    times, ends, prev, levels = step_windows(reference, t_final, step_window)
+    times, ends, prev, levels = step_windows(reference.times, reference.levels, t_final, step_window)
 
     def one(t0, t1, y0, y1):
         size = y1 - y0
         sgn = jnp.where(size >= 0, 1.0, -1.0)
         mag = jnp.abs(size)
-        win = (t >= t0 - 1e-12) & (t < t1 - 1e-12) & valid
+        nominal = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
+        win = nominal & valid
         ok = (mag > 0) & (t0 < t_final) & jnp.any(win)
         prog = sgn * (y - y0) / jnp.where(mag > 0, mag, 1.0)  # 0 at start, 1 at the new level
         big = jnp.inf
@@ -115,12 +119,13 @@ def step_metrics(t, y, reference: StepSequence, t_final: float, step_window=jnp.
         t90 = jnp.min(jnp.where(win & (prog >= 0.9), t, big))
         rise = t90 - jnp.where(jnp.isfinite(t10), t10, t0)
         over = 100 * jnp.maximum(jnp.max(jnp.where(win, prog, -big)) - 1.0, 0.0)
-        t_last = jnp.max(jnp.where(win, t, -big))  # the window's last sample
+        t_last = jnp.max(jnp.where(nominal, t, -big))  # the window's last sample
         tail = win & (t >= t_last - 0.1 * (t1 - t0))
         mean_tail = jnp.sum(jnp.where(tail, y, 0.0)) / jnp.maximum(jnp.sum(tail), 1)
         sse = 100 * jnp.abs(mean_tail - y1) / jnp.where(mag > 0, mag, 1.0)
+        reached = jnp.any(win & (t >= t_last - 1e-12))  # the window's end came before a failure
         nan = jnp.nan
-        return jnp.where(ok, rise, nan), jnp.where(ok, over, nan), jnp.where(ok, sse, nan)
+        return jnp.where(ok, rise, nan), jnp.where(ok, over, nan), jnp.where(ok & reached, sse, nan)
 
     return jax.vmap(one)(times, ends, prev, levels)
 

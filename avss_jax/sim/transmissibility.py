@@ -35,7 +35,8 @@ from ..model.params import PlantParams
 from ..model.plant import outputs, travel, vector_field
 from ..model.reference import StepSequence
 from ..model.roads import Flat, Sine
-from .simulate import Simulator, simulate_jit
+from .simulate import simulate_jit
+from .simulator import Simulator
 
 OUTPUTS = ("body_acc", "travel", "tyre_load")
 

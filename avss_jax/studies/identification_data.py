@@ -16,7 +16,8 @@ from ..controllers.pid import PID
 from ..model.params import PlantParams
 from ..model.reference import StepSequence
 from ..model.roads import AbstractRoad, Flat
-from ..sim.simulate import Simulator, simulate
+from ..sim.simulate import simulate
+from ..sim.simulator import Simulator
 
 __all__ = [
     "multilevel_steps",

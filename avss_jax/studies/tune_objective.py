@@ -63,7 +63,7 @@ from ..model.poles import PoleParam
 from ..model.reference import Prefilter, StepSequence
 from ..model.roads import AbstractRoad
 from ..sim.metrics import MetricSettings, performance_index, settle_window
-from ..sim.simulate import Simulator
+from ..sim.simulator import Simulator
 from .tune_rollout import rollout
 from .tune_settings import AGGREGATES, TuneSettings
 from .tune_surrogates import _hinge, soft_step_metrics

@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import math
 
-import jax
-import jax.numpy as jnp
-
 from ..model.params import PlantParams
 from ..model.reference import StepSequence
 from ..model.roads import AbstractRoad
-from ..sim.simulate import Simulator, Solution, initial_carry, loop_body, scan_inputs, to_solution
+from ..sim.loop import run
+from ..sim.simulate import Solution, to_solution
+from ..sim.simulator import Simulator
 
 # -- the checkpointed closed loop ----------------------------------------------------------------
 
@@ -34,18 +33,8 @@ def rollout(
     segment: int = 0,
     checkpoint: bool = True,
 ) -> Solution:
-    """`simulate` with segment-wise `jax.checkpoint` (module docstring). Same arithmetic, same
-    `Solution`; `x0` is the origin at rest."""
-    body = loop_body(plant, road, controller, reference, sim)
-    n = sim.n_steps
-    m = _segment_length(n, segment)
-
-    def seg(carry, ks):
-        return jax.lax.scan(body, carry, ks)
-
-    if checkpoint:
-        seg = jax.checkpoint(seg)
-    ks, rs = scan_inputs(reference, sim)
-    xs = (ks.reshape(n // m, m), rs.reshape(n // m, m))
-    carry, outs = jax.lax.scan(seg, initial_carry(plant, controller, sim, jnp.zeros(6)), xs)
-    return to_solution(controller, road, sim, carry, tuple(o.reshape(n, *o.shape[2:]) for o in outs), rs)
+    """`simulate` with segment-wise `jax.checkpoint` (module docstring): the same loop
+    (`avss_jax.sim.loop.run`), the same `Solution`; `x0` is the origin at rest."""
+    m = _segment_length(sim.n_steps, segment) if checkpoint else 0
+    out = run(plant, road, controller, reference, sim, record=True, segment=m)
+    return to_solution(road, reference, sim, controller, out)

@@ -26,7 +26,7 @@ def soft_step_metrics(
 
     **Returns:** `(rise, overshoot, valid)`, one entry per step of `reference`.
     """
-    times, ends, prev, levels = step_windows(reference, t_final, step_window)
+    times, ends, prev, levels = step_windows(reference.times, reference.levels, t_final, step_window)
 
     def one(t0, t1, y0, y1):
         size = y1 - y0

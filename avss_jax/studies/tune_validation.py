@@ -15,9 +15,9 @@ from jaxtyping import Array
 from ..model.params import PlantParams
 from ..model.roads import AbstractRoad
 from ..sim.ensemble import perturb
-from ..sim.experiment import evaluate
-from ..sim.metrics import compute_metrics, step_metrics
-from ..sim.simulate import Solution, simulate
+from ..sim.experiment import batch_axes, evaluate, evaluate_batch
+from ..sim.loop import no_axes
+from ..sim.simulate import Solution
 from .tune_objective import Problem
 from .tune_settings import TuneSettings
 
@@ -55,24 +55,22 @@ class Validation(eqx.Module):
         return cls(plants, roads, jax.tree.map(cat, *ps), rep, cat(*x0s), n)
 
 
-def _eval_one(ctrl, plant, road, x0, reference, sim, metrics):
-    sol = simulate(plant, road, ctrl, reference, sim, x0)
-    m = compute_metrics(sol, plant, reference, metrics, sim.n_steps * sim.Ts)
-    valid = jnp.arange(sim.n_steps) < sol.k_fail  # measured up to a failure only
-    rise, over, _ = step_metrics(sol.t, sol.y, reference, sim.n_steps * sim.Ts, valid=valid)
-    return dict(m, rise_time_s_steps=rise, overshoot_pct_steps=over)
+def _eval_batch(ctrl, plants, roads, x0, reference, sim, metrics):
+    n = int(jnp.shape(x0)[0])
+    every = lambda tree: batch_axes(tree, lambda a: a)  # noqa: E731
+    axes = (every(plants), every(roads), no_axes(ctrl), no_axes(reference))
+    return evaluate_batch(plants, roads, ctrl, reference, sim, metrics, x0, batch=n, axes=axes)
 
 
 # Module level, so that before/after, validation and held-out sets of one size share one compile.
-_eval_batch = eqx.filter_jit(eqx.filter_vmap(_eval_one, in_axes=(None, 0, 0, 0, None, None, None)))
+_eval_batch = eqx.filter_jit(_eval_batch)
 _trajectory = eqx.filter_jit(lambda c, p, r, ref, sim, ms: evaluate(p, r, c, ref, sim, ms)[0])
 
 
 def evaluate_set(problem: Problem, theta, plants=None, roads=None, x0=None) -> dict[str, Array]:
     """Exact metrics (the plant as given, hard guards, the configured travel limit) of the
-    controller of `theta` on a batch of scenarios (default: the problem's own): `evaluate` under
-    `vmap`, plus the per-step `rise_time_s_steps` and `overshoot_pct_steps` (the headline values
-    are the worst step)."""
+    controller of `theta` on a batch of scenarios (default: the problem's own): one batch of
+    `evaluate_batch`."""
     ctrl = dataclasses.replace(problem.controller_at(jnp.asarray(theta)), soft=False)
     plants = problem.plants if plants is None else plants
     roads = problem.roads if roads is None else roads

@@ -20,7 +20,8 @@ from ..controllers.relay import Relay
 from ..model.params import PlantParams
 from ..model.reference import StepSequence
 from ..model.roads import Flat
-from ..sim.simulate import Simulator, simulate_jit
+from ..sim.simulate import simulate_jit
+from ..sim.simulator import Simulator
 
 
 def relay_experiment(

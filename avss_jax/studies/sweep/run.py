@@ -2,9 +2,11 @@
 
 Scenarios are cut into chunks of `chunk_size` (the last one padded by repeating its last
 scenario), so memory is bounded whatever the sweep size; each chunk has the same shape, so each
-controller compiles once. Within a chunk the scenarios are `eqx.filter_vmap`-ed; the batch axis is
-sharded over a 1-D `jax.sharding.Mesh` of `jax.devices()` with `NamedSharding(mesh, P("batch"))`
-(the compiled chunk is padded up to a multiple of the device count). A failing scenario is a
+controller compiles once. Within a chunk the batch axis is sharded over a 1-D `jax.sharding.Mesh` of
+`jax.devices()` with `NamedSharding(mesh, P("batch"))` (the compiled chunk is padded up to a
+multiple of the device count), and each device runs its rows as one component-major batch with
+the metrics accumulated online (`avss_jax.sim.experiment.evaluate_batch`), so a chunk stores no
+trajectory. A failing scenario is a
 status value in its row (`avss_jax.sim.simulate.Status`); it never aborts the chunk.
 
 **Several processes / hosts.** `avss sweep --coordinator HOST:PORT --num-processes N
@@ -28,54 +30,53 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ..._x64 import require_x64
-from ...sim.experiment import evaluate
-from ...sim.simulate import STATUS_NAMES
+from ...sim.experiment import evaluate_batch
+from ...sim.simulator import STATUS_NAMES
 from .plan import SweepPlan
-
-
-def _scalar_mask(leaves) -> tuple[bool, ...]:
-    """Which leaves travel as batch columns: every float64 scalar (the swept ones and the rest)."""
-    return tuple(np.asarray(x).shape == () and np.asarray(x).dtype == np.float64 for x in leaves)
-
 
 _COMPILED: dict = {}
 
 
-def _batched(treedef, mask: tuple[bool, ...], mesh: Mesh, static=None):
-    """`jit(filter_vmap(evaluate))` over one chunk, sharded over `mesh`.
+def _batched(treedef, swept: tuple[int, ...], n_leaves: int, mesh: Mesh, static=None):
+    """The compiled chunk: `evaluate_batch` of each device's rows, under `shard_map` over `mesh`.
 
-    Every scalar float leaf of the array part of the `evaluate` arguments is a column of the
-    batch (shape (chunk, n_scalars)), swept or not; the other array leaves (poles, step times,
-    ...) are replicated, and `static`, the non-array part (`eqx.partition`: an MLP's activation
-    function), is part of the program. So the compiled program depends only on the structure
-    (controller kind, static settings, mesh), not on which keys are swept: sweeps of different
-    keys with the same controllers share it (cached here, per process).
+    The swept leaves (indices `swept` of the array part of the `evaluate` arguments) are the
+    columns of the batch, shape (chunk, len(swept)); every other array leaf (the rest of the
+    plant, the poles, the step times, ...) is replicated, shared by the rows, and `static`, the
+    non-array part (`eqx.partition`: an MLP's activation function), is part of the program. Each
+    device runs its rows as one component-major batch (`avss_jax.sim.loop`), with the swept
+    leaves `(rows,)` arrays and the rest scalars. Compiled once per structure (controller kind,
+    static settings, swept leaves, mesh; cached here, per process).
     """
     static_leaves, static_def = jax.tree_util.tree_flatten(static)
     key = (
         treedef,
-        mask,
+        swept,
+        n_leaves,
         static_def,
         tuple(static_leaves),
         mesh.devices.shape,
         tuple(d.id for d in mesh.devices.flat),
     )
     if key not in _COMPILED:
+        col = {i: j for j, i in enumerate(swept)}
 
-        def one(scalars, others):
-            it_s, it_o = iter(range(scalars.shape[0])), iter(others)
-            leaves = [scalars[next(it_s)] if m else next(it_o) for m in mask]
-            args = eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static)
-            _, metrics = evaluate(*args)
-            return metrics
+        def local(columns, others):
+            rows = columns.shape[0]
+            it = iter(others)
+            leaves = [columns[:, col[i]] if i in col else next(it) for i in range(n_leaves)]
+            marks = [0 if i in col else None for i in range(n_leaves)]
+            plant, road, ctrl, ref, sim, settings = eqx.combine(
+                jax.tree_util.tree_unflatten(treedef, leaves), static
+            )
+            axes = jax.tree_util.tree_unflatten(treedef, marks)[:4]
+            return evaluate_batch(plant, road, ctrl, ref, sim, settings, batch=rows, axes=axes)
 
-        vm = eqx.filter_vmap(one, in_axes=(0, None))
-
-        def chunk(scalars, others):
-            return vm(scalars, others)
-
+        fn = jax.shard_map(
+            local, mesh=mesh, in_specs=(P("batch", None), P()), out_specs=P("batch"), check_vma=False
+        )
         _COMPILED[key] = jax.jit(
-            chunk,
+            fn,
             in_shardings=(NamedSharding(mesh, P("batch", None)), NamedSharding(mesh, P())),
             out_shardings=NamedSharding(mesh, P("batch")),
         )
@@ -118,12 +119,12 @@ class ChunkRunner:
         self.fns, self.base, self.columns, self.others = {}, {}, {}, {}
         for n in plan.controllers:
             leaves = plan.leaves[n]
-            mask = _scalar_mask(leaves)
-            self.fns[n] = _batched(plan.treedefs[n], mask, self.mesh, plan.statics[n])
-            self.base[n] = np.array([float(x) for x, m in zip(leaves, mask) if m], dtype=np.float64)
-            col = np.cumsum(mask) - 1  # leaf index -> column index
+            swept = tuple(sorted({i for idx in plan.slots[n] for i in idx}))
+            self.fns[n] = _batched(plan.treedefs[n], swept, len(leaves), self.mesh, plan.statics[n])
+            self.base[n] = np.array([float(leaves[i]) for i in swept], dtype=np.float64)
+            col = {i: j for j, i in enumerate(swept)}  # leaf index -> column index
             self.columns[n] = [np.array([col[i] for i in idx], dtype=int) for idx in plan.slots[n]]
-            self.others[n] = [_global(np.asarray(x), rep) for x, m in zip(leaves, mask) if not m]
+            self.others[n] = [_global(np.asarray(x), rep) for i, x in enumerate(leaves) if i not in col]
 
     def __call__(self, values: np.ndarray) -> dict[str, dict[str, jax.Array]]:
         values = np.asarray(values, dtype=np.float64)

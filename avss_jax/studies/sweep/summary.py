@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from ...sim.metrics import passive_ratio
-from ...sim.simulate import STATUS_NAMES
+from ...sim.simulator import STATUS_NAMES
 from .plan import SweepPlan
 
 PERCENTILES = (5, 50, 95, 99)

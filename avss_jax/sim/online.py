@@ -1,0 +1,231 @@
+"""The metrics of `avss_jax.sim.metrics`, accumulated sample by sample in the closed loop's carry.
+
+`compute_metrics` measures a stored trajectory. The loop (`avss_jax.sim.loop`) measures the same
+quantities as it runs, so that a batch stores nothing per sample and its memory does not grow
+with the horizon: sums and maxima over the valid samples, the ISO 2631 Wk filter's state
+(`avss_jax.model.comfort.wk_sos`, the same cascade as `wk_filter`), and for every reference step
+its first 10 % and 90 % crossing, its largest progress and the sums of its tail. The windows are
+those of `metrics.step_windows` and `metrics.settle_window`, known before the loop starts (a
+step's tail starts `0.1 (t1 - t0)` before the window's last sample), except the start of the
+settling window, which follows the last change of the road seen so far.
+
+Every array here has the shape of the batch (`()` for one run, `(B,)` for a component-major
+batch), with a leading axis of the reference's steps for the per-step ones. `init` builds the
+accumulators and the loop-invariant context, `update` adds one sample, `finish` returns the dict
+of `compute_metrics` (the same keys, order, dtypes and values to rounding: the sums are
+sequential here, pairwise there; `tests/test_loop.py`).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..model.comfort import wk_sos
+from ..model.plant import _forces
+from .metrics import step_windows
+from .simulator import Status
+
+_EPS = 1e-12  # the window edges' tolerance of `metrics.step_metrics`
+
+
+def _per_step(a, nb: int):
+    """A reference array `(k,)` (shared) or `(B, k)` (batched) as `(k, 1...)` or `(k, B)`."""
+    a = jnp.asarray(a)
+    return a.reshape(a.shape + (1,) * nb) if a.ndim == 1 else jnp.moveaxis(a, -1, 0)
+
+
+def init(reference, settings, plant, sim, batch_shape: tuple[int, ...]):
+    """The loop-invariant context and the zeroed accumulators of a run (module docstring)."""
+    nb = len(batch_shape)
+    n, Ts = sim.n_steps, sim.Ts
+    t_final = n * Ts
+    times, levels = _per_step(reference.times, nb), _per_step(reference.levels, nb)
+    t0, t1, y0, y1 = step_windows(times, levels, t_final, settings.step_window)
+    # The window's last sample (index c, time c Ts): the largest k < n with k Ts < t1 - eps.
+    c = jnp.ceil((t1 - _EPS) / Ts) - 1
+    c = jnp.where((c + 1) * Ts < t1 - _EPS, c + 1, c)
+    c = jnp.minimum(jnp.where(c * Ts >= t1 - _EPS, c - 1, c), n - 1)
+    t_last = c * Ts
+    size = y1 - y0
+    mag = jnp.abs(size)
+    ctx = {
+        "t0": t0,
+        "t1": t1,
+        "y0": y0,
+        "y1": y1,
+        "sgn": jnp.where(size >= 0, 1.0, -1.0),
+        "mag": jnp.where(mag > 0, mag, 1.0),
+        "ok": (mag > 0) & (t0 < t_final),
+        "t_last": t_last,
+        "tail_from": t_last - 0.1 * (t1 - t0),
+        "times": times,
+        "sos": wk_sos(t_final / n),  # the sample time `weighted_rms` is given
+        "static": (plant.ms + plant.mu) * 9.81,
+        "t_final": t_final,
+        "dt": t_final / n,
+    }
+    dtype = jnp.result_type(float)
+    zero = jnp.zeros(batch_shape, dtype)
+    steps = jnp.zeros(jnp.broadcast_shapes(t0.shape, batch_shape), dtype)
+    acc = {
+        "count": jnp.zeros(batch_shape, jnp.int32),
+        "bad": jnp.zeros(batch_shape, bool),
+        "k_bad": jnp.zeros(batch_shape, jnp.int32),
+        **{k: zero for k in ("J", "u2", "acc2", "defl2", "y2", "load2", "aw2")},
+        **{k: zero for k in ("u_peak", "acc_peak", "y_peak", "load_peak")},
+        "off": jnp.zeros(batch_shape, jnp.int32),
+        "wk": jnp.zeros((4, 2) + batch_shape, dtype),
+        "any": steps > 0,
+        "t10": steps + jnp.inf,
+        "t90": steps + jnp.inf,
+        "pmax": steps - jnp.inf,
+        "tail_sum": steps,
+        "tail_n": jnp.zeros(steps.shape, jnp.int32),
+        "reached": steps > 0,
+        "w_prev": zero,
+        "t_move": zero - jnp.inf,
+        "dev": zero - jnp.inf,
+        "settle_any": zero > 0,
+    }
+    return ctx, acc
+
+
+def _wk(sos, z, x):
+    """One sample through the Wk cascade (transposed direct form II, as `comfort.wk_filter`)."""
+    rows = []
+    for i in range(sos.shape[0]):
+        b0, b1, b2, _, a1, a2 = (float(v) for v in sos[i])
+        y = b0 * x + z[i, 0]
+        rows.append(jnp.stack([b1 * x - a1 * y + z[i, 1], b2 * x - a2 * y]))
+        x = y
+    return jnp.stack(rows), x
+
+
+def update(ctx, acc, settings, plant, k, t, sim_valid, x, y, r, u, w):
+    """`acc` with sample `k` added (at time `t`, state `x`, travel `y`, reference `r`, applied
+    input `u`, road `w`). `sim_valid`: the sample is before the loop's first failure. A sample whose
+    squares make a running sum non-finite marks the run `nonfinite` from it (`metrics.nonfinite_from`)
+    and is not counted, nor is any after it."""
+    susp, act = _forces(x, plant)
+    body_acc = (susp + act) / plant.ms
+    defl = x[1] - w
+    err = ((y - r) / settings.y_max) ** 2 + (u / settings.u_max) ** 2
+    live = sim_valid & ~acc["bad"]
+    sums = {"J": err, "u2": u**2, "acc2": body_acc**2, "defl2": defl**2}
+    cand = {key: acc[key] + jnp.where(live, v, 0.0) for key, v in sums.items()}
+    finite = jnp.isfinite(y)
+    for v in cand.values():
+        finite = finite & jnp.isfinite(v)
+    valid = live & finite
+    newly_bad = live & ~finite
+    new = dict(acc)
+    new["bad"] = acc["bad"] | newly_bad
+    new["k_bad"] = jnp.where(newly_bad, k, acc["k_bad"]).astype(jnp.int32)
+    new["count"] = acc["count"] + valid
+
+    def add(key, v):
+        new[key] = acc[key] + jnp.where(valid, v, 0.0)
+
+    def peak(key, v):
+        new[key] = jnp.where(valid, jnp.maximum(acc[key], v), acc[key])
+
+    for key, v in sums.items():
+        add(key, v)
+    ratio = jnp.abs(plant.kt * defl) / ctx["static"]
+    add("y2", y**2)
+    add("load2", ratio**2)
+    peak("u_peak", jnp.abs(u))
+    peak("acc_peak", jnp.abs(body_acc))
+    peak("y_peak", jnp.abs(y))
+    peak("load_peak", ratio)
+    new["off"] = acc["off"] + (valid & (-plant.kt * defl < -ctx["static"]))
+    wk, aw = _wk(ctx["sos"], acc["wk"], body_acc)
+    new["wk"] = jnp.where(valid, wk, acc["wk"])
+    add("aw2", aw**2)
+
+    # The reference steps' windows.
+    win = valid & (t >= ctx["t0"] - _EPS) & (t < ctx["t1"] - _EPS)
+    prog = ctx["sgn"] * (y - ctx["y0"]) / ctx["mag"]
+    new["any"] = acc["any"] | win
+    new["t10"] = jnp.where(win & (prog >= 0.1), jnp.minimum(acc["t10"], t), acc["t10"])
+    new["t90"] = jnp.where(win & (prog >= 0.9), jnp.minimum(acc["t90"], t), acc["t90"])
+    new["pmax"] = jnp.where(win, jnp.maximum(acc["pmax"], prog), acc["pmax"])
+    tail = win & (t >= ctx["tail_from"])
+    new["tail_sum"] = acc["tail_sum"] + jnp.where(tail, y, 0.0)
+    new["tail_n"] = acc["tail_n"] + tail
+    new["reached"] = acc["reached"] | (win & (t >= ctx["t_last"] - _EPS))
+
+    # The settling window starts `settle_delay` after the road last moved (at any sample, valid
+    # or not, as `metrics.settle_window` reads the whole road).
+    moving = (k > 0) & (w != acc["w_prev"])
+    t_move = jnp.where(moving, t, acc["t_move"])
+    dev = jnp.where(moving, -jnp.inf, acc["dev"])
+    settle_any = jnp.where(moving, False, acc["settle_any"])
+    s0 = t_move + settings.settle_delay
+    later = jnp.where(ctx["times"] >= s0 - _EPS, ctx["times"], jnp.inf)
+    s1 = jnp.minimum(jnp.min(later, axis=0), ctx["t_final"])
+    inside = valid & (t >= s0 - _EPS) & (t < s1 - _EPS)
+    new["dev"] = jnp.where(inside, jnp.maximum(dev, jnp.abs(y - r)), dev)
+    new["settle_any"] = settle_any | inside
+    new["t_move"] = t_move
+    new["w_prev"] = jnp.broadcast_to(w, acc["w_prev"].shape)
+    return new
+
+
+def _nanmax(a):
+    return jnp.where(jnp.all(jnp.isnan(a), axis=0), jnp.nan, jnp.nanmax(a, axis=0))
+
+
+def finish(ctx, acc, settings, status, k_fail, counters):
+    """The metrics dict of `compute_metrics` from the accumulators and the loop's final `status`
+    and `k_fail`."""
+    status = jnp.where(acc["bad"], Status.NONFINITE, status).astype(status.dtype)
+    k_fail = jnp.where(acc["bad"], acc["k_bad"], k_fail).astype(k_fail.dtype)
+    cnt = acc["count"]
+    some = cnt > 0
+
+    def mean(s):
+        return jnp.where(some, s / jnp.maximum(cnt, 1), jnp.nan)
+
+    def peak(v):
+        return jnp.where(some, v, jnp.nan)
+
+    nan = jnp.nan
+    ok_step = ctx["ok"] & acc["any"]
+    rise = jnp.where(ok_step, acc["t90"] - jnp.where(jnp.isfinite(acc["t10"]), acc["t10"], ctx["t0"]), nan)
+    over = jnp.where(ok_step, 100 * jnp.maximum(acc["pmax"] - 1.0, 0.0), nan)
+    tail_mean = acc["tail_sum"] / jnp.maximum(acc["tail_n"], 1)
+    sse = jnp.where(ok_step & acc["reached"], 100 * jnp.abs(tail_mean - ctx["y1"]) / ctx["mag"], nan)
+    rise_w, over_w, sse_w = _nanmax(rise), _nanmax(over), _nanmax(sse)
+    meets_rise = rise_w <= settings.rise_max
+    meets_over = over_w <= settings.overshoot_max
+    ok = status == Status.OK
+    y_peak = peak(acc["y_peak"])
+    m = {
+        "J": mean(acc["J"]),
+        "J_partial": ~ok,
+        "rise_time_s": rise_w,
+        "overshoot_pct": over_w,
+        "steady_state_error_pct": sse_w,
+        "control_peak_pct": 100 * peak(acc["u_peak"]) / settings.u_max,
+        "control_rms": jnp.sqrt(mean(acc["u2"])),
+        "body_acc_rms": jnp.sqrt(mean(acc["acc2"])),
+        "body_acc_peak": peak(acc["acc_peak"]),
+        "travel_max": y_peak,
+        "tyre_deflection_rms": jnp.sqrt(mean(acc["defl2"])),
+        "tyre_load_ratio_peak": peak(acc["load_peak"]),
+        "body_acc_wk_rms": jnp.sqrt(mean(acc["aw2"])),
+        "tyre_load_rms_ratio": jnp.sqrt(mean(acc["load2"])),
+        "time_off_ground_s": ctx["dt"] * acc["off"],
+        "travel_rms": jnp.sqrt(mean(acc["y2"])),
+        "travel_limit_use": y_peak / settings.y_max,
+        "settle_dev": jnp.where(acc["settle_any"], acc["dev"], nan),
+        "meets_rise": meets_rise & ok,
+        "meets_overshoot": meets_over & ok,
+        "meets_requirements": meets_rise & meets_over & ok,
+        "status": status,
+        "k_fail": k_fail,
+    }
+    for key in ("n_g_floor", "n_saturated"):
+        m[key] = jnp.broadcast_to(jnp.asarray(counters.get(key, 0)), status.shape)
+    return m
