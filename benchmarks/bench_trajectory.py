@@ -35,7 +35,6 @@ from avss_jax.controllers import AbstractController
 from avss_jax.controllers.fbl import FBL, lie_derivatives
 from avss_jax.controllers.pid import PID
 from avss_jax.model.poles import to_arrays
-from avss_jax.sim.batch_loop import batch_axes, batch_metrics
 
 from . import target, timed
 
@@ -61,16 +60,17 @@ def mass_J(m, plant, road, c, ref, sim):
 
 
 def mass_batch(ms, plant, road, c, ref, sim, st=None) -> dict:
-    """`batch_loop.batch_metrics` with one trajectory per sprung mass in `ms` (the FBL's design
-    model follows it; `st`: `MetricSettings`, default ones): the batch path of `bench_numba`,
-    `profile_isa` and `profile_loop`."""
+    """`evaluate_batch` (every metric, online) with one trajectory per sprung mass in `ms` (the
+    FBL's design model follows it; `st`: `MetricSettings`, default ones): the component-major
+    batch that `avss sweep` runs on each device, for `bench_numba`, `profile_isa` and
+    `profile_loop`."""
     p = dataclasses.replace(plant, ms=ms)
-    cc, ca = c, None
+    cc, ca = c, av.batch_axes(c)
     if isinstance(c, FBL):
-        cc, ca = dataclasses.replace(c, model=p.smoothed()), batch_axes(c, lambda q: q.model.ms)
-    axes = (batch_axes(plant, lambda q: q.ms), None, ca)
+        cc, ca = dataclasses.replace(c, model=p.smoothed()), av.batch_axes(c, lambda q: q.model.ms)
+    axes = (av.batch_axes(plant, lambda q: q.ms), av.batch_axes(road), ca, av.batch_axes(ref))
     st = av.MetricSettings() if st is None else st
-    return batch_metrics(p, road, cc, ref, sim, st, axes=axes, batch=ms.shape[0])
+    return av.evaluate_batch(p, road, cc, ref, sim, st, batch=ms.shape[0], axes=axes)
 
 
 class Replay(AbstractController):

@@ -41,7 +41,12 @@ def init(reference, settings, plant, sim, batch_shape: tuple[int, ...]):
     t_final = n * Ts
     times, levels = _per_step(reference.times, nb), _per_step(reference.levels, nb)
     t0, t1, y0, y1 = step_windows(times, levels, t_final, settings.step_window)
-    # The window's last sample (index c, time c Ts): the largest k < n with k Ts < t1 - eps.
+    # The window's first and last samples: the smallest k with k Ts >= t0 - eps, and the largest
+    # k < n with k Ts < t1 - eps (so that, the valid samples being those before k_fail, whether
+    # a window has any and whether its last one is valid follow from k_fail alone, in `finish`).
+    a = jnp.ceil((t0 - _EPS) / Ts)
+    a = jnp.where((a - 1) * Ts >= t0 - _EPS, a - 1, a)
+    a = jnp.where(a * Ts < t0 - _EPS, a + 1, a)
     c = jnp.ceil((t1 - _EPS) / Ts) - 1
     c = jnp.where((c + 1) * Ts < t1 - _EPS, c + 1, c)
     c = jnp.minimum(jnp.where(c * Ts >= t1 - _EPS, c - 1, c), n - 1)
@@ -55,8 +60,9 @@ def init(reference, settings, plant, sim, batch_shape: tuple[int, ...]):
         "y1": y1,
         "sgn": jnp.where(size >= 0, 1.0, -1.0),
         "mag": jnp.where(mag > 0, mag, 1.0),
-        "ok": (mag > 0) & (t0 < t_final),
-        "t_last": t_last,
+        "ok": (mag > 0) & (t0 < t_final) & (a <= c),
+        "first": a,
+        "last": c,
         "tail_from": t_last - 0.1 * (t1 - t0),
         "times": times,
         "sos": wk_sos(t_final / n),  # the sample time `weighted_rms` is given
@@ -68,20 +74,17 @@ def init(reference, settings, plant, sim, batch_shape: tuple[int, ...]):
     zero = jnp.zeros(batch_shape, dtype)
     steps = jnp.zeros(jnp.broadcast_shapes(t0.shape, batch_shape), dtype)
     acc = {
-        "count": jnp.zeros(batch_shape, jnp.int32),
         "bad": jnp.zeros(batch_shape, bool),
         "k_bad": jnp.zeros(batch_shape, jnp.int32),
         **{k: zero for k in ("J", "u2", "acc2", "defl2", "y2", "load2", "aw2")},
         **{k: zero for k in ("u_peak", "acc_peak", "y_peak", "load_peak")},
         "off": jnp.zeros(batch_shape, jnp.int32),
         "wk": jnp.zeros((4, 2) + batch_shape, dtype),
-        "any": steps > 0,
         "t10": steps + jnp.inf,
         "t90": steps + jnp.inf,
         "pmax": steps - jnp.inf,
         "tail_sum": steps,
         "tail_n": jnp.zeros(steps.shape, jnp.int32),
-        "reached": steps > 0,
         "w_prev": zero,
         "t_move": zero - jnp.inf,
         "dev": zero - jnp.inf,
@@ -121,7 +124,6 @@ def update(ctx, acc, settings, plant, k, t, sim_valid, x, y, r, u, w):
     new = dict(acc)
     new["bad"] = acc["bad"] | newly_bad
     new["k_bad"] = jnp.where(newly_bad, k, acc["k_bad"]).astype(jnp.int32)
-    new["count"] = acc["count"] + valid
 
     def add(key, v):
         new[key] = acc[key] + jnp.where(valid, v, 0.0)
@@ -139,21 +141,20 @@ def update(ctx, acc, settings, plant, k, t, sim_valid, x, y, r, u, w):
     peak("y_peak", jnp.abs(y))
     peak("load_peak", ratio)
     new["off"] = acc["off"] + (valid & (-plant.kt * defl < -ctx["static"]))
-    wk, aw = _wk(ctx["sos"], acc["wk"], body_acc)
-    new["wk"] = jnp.where(valid, wk, acc["wk"])
+    # The filter runs on every sample (as `wk_filter` on the whole trajectory); only the valid
+    # ones count.
+    new["wk"], aw = _wk(ctx["sos"], acc["wk"], body_acc)
     add("aw2", aw**2)
 
     # The reference steps' windows.
     win = valid & (t >= ctx["t0"] - _EPS) & (t < ctx["t1"] - _EPS)
     prog = ctx["sgn"] * (y - ctx["y0"]) / ctx["mag"]
-    new["any"] = acc["any"] | win
     new["t10"] = jnp.where(win & (prog >= 0.1), jnp.minimum(acc["t10"], t), acc["t10"])
     new["t90"] = jnp.where(win & (prog >= 0.9), jnp.minimum(acc["t90"], t), acc["t90"])
     new["pmax"] = jnp.where(win, jnp.maximum(acc["pmax"], prog), acc["pmax"])
     tail = win & (t >= ctx["tail_from"])
     new["tail_sum"] = acc["tail_sum"] + jnp.where(tail, y, 0.0)
     new["tail_n"] = acc["tail_n"] + tail
-    new["reached"] = acc["reached"] | (win & (t >= ctx["t_last"] - _EPS))
 
     # The settling window starts `settle_delay` after the road last moved (at any sample, valid
     # or not, as `metrics.settle_window` reads the whole road).
@@ -181,7 +182,7 @@ def finish(ctx, acc, settings, status, k_fail, counters):
     and `k_fail`."""
     status = jnp.where(acc["bad"], Status.NONFINITE, status).astype(status.dtype)
     k_fail = jnp.where(acc["bad"], acc["k_bad"], k_fail).astype(k_fail.dtype)
-    cnt = acc["count"]
+    cnt = k_fail  # the valid samples are those before k_fail
     some = cnt > 0
 
     def mean(s):
@@ -191,11 +192,12 @@ def finish(ctx, acc, settings, status, k_fail, counters):
         return jnp.where(some, v, jnp.nan)
 
     nan = jnp.nan
-    ok_step = ctx["ok"] & acc["any"]
+    ok_step = ctx["ok"] & (ctx["first"] < k_fail)  # some valid sample in the window
     rise = jnp.where(ok_step, acc["t90"] - jnp.where(jnp.isfinite(acc["t10"]), acc["t10"], ctx["t0"]), nan)
     over = jnp.where(ok_step, 100 * jnp.maximum(acc["pmax"] - 1.0, 0.0), nan)
     tail_mean = acc["tail_sum"] / jnp.maximum(acc["tail_n"], 1)
-    sse = jnp.where(ok_step & acc["reached"], 100 * jnp.abs(tail_mean - ctx["y1"]) / ctx["mag"], nan)
+    reached = ctx["last"] < k_fail  # the window's last sample is valid
+    sse = jnp.where(ok_step & reached, 100 * jnp.abs(tail_mean - ctx["y1"]) / ctx["mag"], nan)
     rise_w, over_w, sse_w = _nanmax(rise), _nanmax(over), _nanmax(sse)
     meets_rise = rise_w <= settings.rise_max
     meets_over = over_w <= settings.overshoot_max
