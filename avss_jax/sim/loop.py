@@ -136,7 +136,7 @@ def run(
     ref_batched = batch is not None and _batched(ref_ax)
     rs = None if ref_batched else jax.vmap(reference)(ks * sim.Ts)
     if settings is not None:
-        ctx, acc0 = online.init(reference, settings, plant, sim, bshape)
+        ctx, acc0 = online.init(reference, settings, plant, sim, bshape, jnp.shape(road_at(0.0)))
     else:
         ctx, acc0 = None, {}
 
@@ -179,6 +179,7 @@ def run(
                 pend["r"],
                 pend["u"],
                 pend["w"],
+                pend["a"],
             )
         return x, status_new, k_fail, acc
 
@@ -200,15 +201,16 @@ def run(
             # is computed once. Otherwise XLA fuses the controller's arithmetic (for the FBL, its
             # closed-form Lie derivatives) into each of the four RK4 stages' kernels.
             u_applied = jax.lax.cond(k >= 0, lambda a: a, lambda a: a * 0.0, u_applied)
-        x_next, solver_ok = advance(sim, x, t, (plant_run, road_arg, u_applied))
+        x_next, solver_ok, dx = advance(sim, x, t, (plant_run, road_arg, u_applied))
         pend = {
             "alive": alive,
             "u_ok": u_ok,
             "solver_ok": jnp.broadcast_to(solver_ok, bshape),
-            "k": jnp.broadcast_to(k, bshape),
+            "a": dx[2],  # the body acceleration at x (`acting_on` changes only the valve)
+            "k": k,  # r and w: shared (scalars) unless the reference or road is batched
             "u": u_applied,
-            "r": jnp.broadcast_to(r, bshape),
-            "w": jnp.broadcast_to(w, bshape),
+            "r": r,
+            "w": w,
         }
         out = (x, y, u_applied) if record else None
         return (x_next, x, cstate_next, status, k_fail, acc, pend), out
@@ -223,10 +225,11 @@ def run(
         "alive": zero < 0,
         "u_ok": zero == 0,
         "solver_ok": zero == 0,
-        "k": jnp.full(bshape, -1, ks.dtype),
+        "a": zero,
+        "k": jnp.array(-1, ks.dtype),
         "u": zero,
-        "r": zero,
-        "w": zero,
+        "r": jnp.zeros(jnp.shape(rs[0]) if rs is not None else bshape, dtype),
+        "w": jnp.zeros(jnp.shape(road_at(0.0)), dtype),
     }
     carry0 = (
         x0,

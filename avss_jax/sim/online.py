@@ -19,9 +19,9 @@ sequential here, pairwise there; `tests/test_loop.py`).
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 from ..model.comfort import wk_sos
-from ..model.plant import _forces
 from .metrics import step_windows
 from .simulator import Status
 
@@ -34,8 +34,9 @@ def _per_step(a, nb: int):
     return a.reshape(a.shape + (1,) * nb) if a.ndim == 1 else jnp.moveaxis(a, -1, 0)
 
 
-def init(reference, settings, plant, sim, batch_shape: tuple[int, ...]):
-    """The loop-invariant context and the zeroed accumulators of a run (module docstring)."""
+def init(reference, settings, plant, sim, batch_shape: tuple[int, ...], road_shape: tuple[int, ...] = ()):
+    """The loop-invariant context and the zeroed accumulators of a run (module docstring);
+    `road_shape`: the shape of the road's height at a sample (`()` unless the road is batched)."""
     nb = len(batch_shape)
     n, Ts = sim.n_steps, sim.Ts
     t_final = n * Ts
@@ -76,21 +77,46 @@ def init(reference, settings, plant, sim, batch_shape: tuple[int, ...]):
     acc = {
         "bad": jnp.zeros(batch_shape, bool),
         "k_bad": jnp.zeros(batch_shape, jnp.int32),
-        **{k: zero for k in ("J", "u2", "acc2", "defl2", "y2", "load2", "aw2")},
-        **{k: zero for k in ("u_peak", "acc_peak", "y_peak", "load_peak")},
-        "off": jnp.zeros(batch_shape, jnp.int32),
+        "sum": jnp.zeros((len(SUMS),) + batch_shape, dtype),
+        "peak": jnp.zeros((len(PEAKS),) + batch_shape, dtype),
         "wk": jnp.zeros((4, 2) + batch_shape, dtype),
-        "t10": steps + jnp.inf,
-        "t90": steps + jnp.inf,
-        "pmax": steps - jnp.inf,
-        "tail_sum": steps,
-        "tail_n": jnp.zeros(steps.shape, jnp.int32),
-        "w_prev": zero,
-        "t_move": zero - jnp.inf,
+        # The window open now (index `j`, -1 before the first), then each step's, filled when
+        # its window closes (`_commit`).
+        "j": jnp.full(t0.shape[1:], -1, jnp.int32),
+        **{f"w_{k}": v for k, v in _open(zero).items()},
+        **_open(steps),
+        "w_prev": jnp.zeros(road_shape, dtype),
+        "t_move": jnp.full(road_shape, -jnp.inf, dtype),
         "dev": zero - jnp.inf,
         "settle_any": zero > 0,
     }
     return ctx, acc
+
+
+SUMS = ("J", "u2", "acc2", "defl2", "y2", "load2", "aw2", "off")  # rows of acc["sum"]
+_CHECKED = 4  # the sums whose overflow marks a run nonfinite (`metrics.nonfinite_from`)
+PEAKS = ("u_peak", "acc_peak", "y_peak", "load_peak")  # rows of acc["peak"]
+_WINDOW = ("t10", "t90", "pmax", "tail_sum", "tail_n")
+
+
+def _open(zero):
+    """The accumulators of a window with no sample yet (`_WINDOW`), shaped like `zero`."""
+    n = jnp.zeros(zero.shape, jnp.int32)
+    return dict(zip(_WINDOW, (zero + jnp.inf, zero + jnp.inf, zero - jnp.inf, zero, n)))
+
+
+def _commit(acc, close):
+    """`acc` with the open window's accumulators stored in its step's row where `close`."""
+    rows = jnp.arange(acc["t10"].shape[0]).reshape((-1,) + (1,) * (acc["t10"].ndim - 1))
+    put = close & (rows == acc["j"])
+    return {**acc, **{k: jnp.where(put, acc[f"w_{k}"], acc[k]) for k in _WINDOW}}
+
+
+def _move(acc, moved):
+    """`_commit` where the open window changed, and a fresh one opened there."""
+    acc = _commit(acc, moved)
+    fresh = _open(jnp.zeros_like(acc["w_t10"]))
+    return {**acc, **{f"w_{k}": jnp.where(moved, fresh[k], acc[f"w_{k}"]) for k in _WINDOW}}
 
 
 def _wk(sos, z, x):
@@ -104,57 +130,55 @@ def _wk(sos, z, x):
     return jnp.stack(rows), x
 
 
-def update(ctx, acc, settings, plant, k, t, sim_valid, x, y, r, u, w):
+def update(ctx, acc, settings, plant, k, t, sim_valid, x, y, r, u, w, body_acc):
     """`acc` with sample `k` added (at time `t`, state `x`, travel `y`, reference `r`, applied
-    input `u`, road `w`). `sim_valid`: the sample is before the loop's first failure. A sample whose
+    input `u`, road `w`, body acceleration `body_acc`: the plant's `vector_field` at `x`, third
+    component). `sim_valid`: the sample is before the loop's first failure. A sample whose
     squares make a running sum non-finite marks the run `nonfinite` from it (`metrics.nonfinite_from`)
     and is not counted, nor is any after it."""
-    susp, act = _forces(x, plant)
-    body_acc = (susp + act) / plant.ms
     defl = x[1] - w
+    ratio = jnp.abs(plant.kt * defl) / ctx["static"]
+    # The filter runs on every sample (as `wk_filter` on the whole trajectory); only the valid
+    # ones count.
+    wk, aw = _wk(ctx["sos"], acc["wk"], body_acc)
     err = ((y - r) / settings.y_max) ** 2 + (u / settings.u_max) ** 2
+    off = (-plant.kt * defl < -ctx["static"]).astype(body_acc.dtype)
+    # One array of sums and one of peaks (`SUMS`, `PEAKS`): one kernel each, not one per metric.
+    sums = jnp.stack(jnp.broadcast_arrays(err, u**2, body_acc**2, defl**2, y**2, ratio**2, aw**2, off))
+    peaks = jnp.stack(jnp.broadcast_arrays(jnp.abs(u), jnp.abs(body_acc), jnp.abs(y), ratio))
     live = sim_valid & ~acc["bad"]
-    sums = {"J": err, "u2": u**2, "acc2": body_acc**2, "defl2": defl**2}
-    cand = {key: acc[key] + jnp.where(live, v, 0.0) for key, v in sums.items()}
-    finite = jnp.isfinite(y)
-    for v in cand.values():
-        finite = finite & jnp.isfinite(v)
+    cand = acc["sum"][:_CHECKED] + jnp.where(live, sums[:_CHECKED], 0.0)
+    finite = jnp.isfinite(y) & jnp.all(jnp.isfinite(cand), axis=0)
     valid = live & finite
     newly_bad = live & ~finite
     new = dict(acc)
     new["bad"] = acc["bad"] | newly_bad
     new["k_bad"] = jnp.where(newly_bad, k, acc["k_bad"]).astype(jnp.int32)
+    new["sum"] = acc["sum"] + jnp.where(valid, sums, 0.0)
+    new["peak"] = jnp.where(valid, jnp.maximum(acc["peak"], peaks), acc["peak"])
+    new["wk"] = wk
 
-    def add(key, v):
-        new[key] = acc[key] + jnp.where(valid, v, 0.0)
+    # The reference steps' windows: they are disjoint (the step times increase), so one is open
+    # at a time, `j`, the last step at or before t; its accumulators are moved to its row when
+    # it closes (`_commit`: at the few samples where `j` changes, so under `lax.cond`).
+    j = jnp.sum(t >= ctx["t0"] - _EPS, axis=0, dtype=jnp.int32) - 1
+    moved = j != acc["j"]
+    keys = ("j", *_WINDOW, *(f"w_{k}" for k in _WINDOW))
+    part = lax.cond(jnp.any(moved), lambda a: _move(a, moved), lambda a: a, {k: acc[k] for k in keys})
+    new.update(part, j=j)
+    acc = {**acc, **part}
 
-    def peak(key, v):
-        new[key] = jnp.where(valid, jnp.maximum(acc[key], v), acc[key])
+    def at(key):  # the open window's entry of a per-step context array
+        return jnp.take_along_axis(ctx[key], jnp.maximum(j, 0)[None], axis=0)[0]
 
-    for key, v in sums.items():
-        add(key, v)
-    ratio = jnp.abs(plant.kt * defl) / ctx["static"]
-    add("y2", y**2)
-    add("load2", ratio**2)
-    peak("u_peak", jnp.abs(u))
-    peak("acc_peak", jnp.abs(body_acc))
-    peak("y_peak", jnp.abs(y))
-    peak("load_peak", ratio)
-    new["off"] = acc["off"] + (valid & (-plant.kt * defl < -ctx["static"]))
-    # The filter runs on every sample (as `wk_filter` on the whole trajectory); only the valid
-    # ones count.
-    new["wk"], aw = _wk(ctx["sos"], acc["wk"], body_acc)
-    add("aw2", aw**2)
-
-    # The reference steps' windows.
-    win = valid & (t >= ctx["t0"] - _EPS) & (t < ctx["t1"] - _EPS)
-    prog = ctx["sgn"] * (y - ctx["y0"]) / ctx["mag"]
-    new["t10"] = jnp.where(win & (prog >= 0.1), jnp.minimum(acc["t10"], t), acc["t10"])
-    new["t90"] = jnp.where(win & (prog >= 0.9), jnp.minimum(acc["t90"], t), acc["t90"])
-    new["pmax"] = jnp.where(win, jnp.maximum(acc["pmax"], prog), acc["pmax"])
-    tail = win & (t >= ctx["tail_from"])
-    new["tail_sum"] = acc["tail_sum"] + jnp.where(tail, y, 0.0)
-    new["tail_n"] = acc["tail_n"] + tail
+    win = valid & (j >= 0) & (t < at("t1") - _EPS)
+    prog = at("sgn") * (y - at("y0")) / at("mag")
+    new["w_t10"] = jnp.where(win & (prog >= 0.1), jnp.minimum(acc["w_t10"], t), acc["w_t10"])
+    new["w_t90"] = jnp.where(win & (prog >= 0.9), jnp.minimum(acc["w_t90"], t), acc["w_t90"])
+    new["w_pmax"] = jnp.where(win, jnp.maximum(acc["w_pmax"], prog), acc["w_pmax"])
+    tail = win & (t >= at("tail_from"))
+    new["w_tail_sum"] = acc["w_tail_sum"] + jnp.where(tail, y, 0.0)
+    new["w_tail_n"] = acc["w_tail_n"] + tail
 
     # The settling window starts `settle_delay` after the road last moved (at any sample, valid
     # or not, as `metrics.settle_window` reads the whole road).
@@ -169,7 +193,7 @@ def update(ctx, acc, settings, plant, k, t, sim_valid, x, y, r, u, w):
     new["dev"] = jnp.where(inside, jnp.maximum(dev, jnp.abs(y - r)), dev)
     new["settle_any"] = settle_any | inside
     new["t_move"] = t_move
-    new["w_prev"] = jnp.broadcast_to(w, acc["w_prev"].shape)
+    new["w_prev"] = w
     return new
 
 
@@ -180,6 +204,7 @@ def _nanmax(a):
 def finish(ctx, acc, settings, status, k_fail, counters):
     """The metrics dict of `compute_metrics` from the accumulators and the loop's final `status`
     and `k_fail`."""
+    acc = {**_commit(acc, True), **dict(zip(SUMS, acc["sum"])), **dict(zip(PEAKS, acc["peak"]))}
     status = jnp.where(acc["bad"], Status.NONFINITE, status).astype(status.dtype)
     k_fail = jnp.where(acc["bad"], acc["k_bad"], k_fail).astype(k_fail.dtype)
     cnt = k_fail  # the valid samples are those before k_fail

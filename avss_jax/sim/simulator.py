@@ -139,9 +139,12 @@ def advance(sim: Simulator, x, t0, args):
     **Arguments:** `sim`; `x`, the state `(6,)` or, for the default RK4, a component-major batch
     `(6, B)`; `t0`; `args = (plant, road, u)` of `vector_field` (`road` any callable of `t`).
 
-    **Returns:** `(x1, ok)`, `ok` false where the adaptive solver did not reach `t0 + Ts`.
+    **Returns:** `(x1, ok, dx0)`: `ok` false where the adaptive solver did not reach `t0 + Ts`;
+    `dx0 = vector_field(t0, x, args)`, the derivative at the start (RK4's first stage, so free
+    for the default solver; the loop's online metrics read the body acceleration from it).
     """
     t1 = t0 + sim.Ts
+    dx0 = vector_field(t0, x, args)
     if sim.adaptive:
         import diffrax  # only for the adaptive solvers (`_term_and_solver`)
 
@@ -160,18 +163,18 @@ def advance(sim: Simulator, x, t0, args):
             max_steps=sim.max_steps,
             throw=False,
         )
-        return sol.ys[-1], sol.result == diffrax.RESULTS.successful
+        return sol.ys[-1], sol.result == diffrax.RESULTS.successful, dx0
     h = sim.Ts / sim.n_sub
     if sim.solver == "rk4":
         # Hand-inlined classic RK4: the same arithmetic as diffrax's `RK4` tableau (stages
         # `k_i = dt f(t_i, y_i)`, the `c = 1` stage at `t1`, `y1 = y0 + sum b_i k_i` in order),
         # without diffrax's per-step stage `while_loop` and its stacked-stage buffers, which
         # dominate the cost of a 6-state step on the XLA CPU runtime.
-        def rk4(i, x):
+        def rk4(i, x, f1=None):
             ta = t0 + i * h
             tb = ta + h
             dt = tb - ta
-            k1 = dt * vector_field(ta, x, args)
+            k1 = dt * (vector_field(ta, x, args) if f1 is None else f1)
             k2 = dt * vector_field(ta + 0.5 * dt, x + 0.5 * k1, args)
             k3 = dt * vector_field(ta + 0.5 * dt, x + 0.5 * k2, args)
             k4 = dt * vector_field(tb, x + k3, args)
@@ -185,9 +188,10 @@ def advance(sim: Simulator, x, t0, args):
                 ]
             )
 
-        if sim.n_sub == 1:
-            return rk4(0, x), jnp.array(True)
-        return jax.lax.fori_loop(0, sim.n_sub, rk4, x), jnp.array(True)
+        x = rk4(0, x, dx0)  # t0 + 0 h == t0: the first stage is dx0
+        if sim.n_sub > 1:
+            x = jax.lax.fori_loop(1, sim.n_sub, rk4, x)
+        return x, jnp.array(True), dx0
     term, solver = _term_and_solver(sim)
     state = solver.init(term, t0, t0 + h, x, args)
 
@@ -198,4 +202,4 @@ def advance(sim: Simulator, x, t0, args):
         return x, state
 
     x, _ = jax.lax.fori_loop(0, sim.n_sub, body, (x, state))
-    return x, jnp.array(True)
+    return x, jnp.array(True), dx0

@@ -9,7 +9,8 @@ through the explicit paths of `config.sweep_targets` (`build` read backwards: `p
 `controllers.NAME.prefilter_pole` sets that controller's `prefilter.pole`). Each target must be
 a float scalar leaf holding the swept value in the base scenario; inside the vmapped function
 those leaves are replaced by the scenario's value. Swept ranges are validated before any work
-starts by resolving the config at each grid value or at both ends of each range, so a
+starts by resolving the config at each grid value (at the two ends of an axis of more than
+`spec.CHECK_ALL` values: a parameter's checks are intervals) or at both ends of each range, so a
 non-physical value fails with one line naming the key.
 
 The arguments are split with `eqx.partition(args, eqx.is_array)`: the arrays are the leaves
@@ -133,7 +134,7 @@ def plan_sweep(cfg: dict, chunk_size: int | None = None) -> SweepPlan:
     """
     spec = parse_spec(cfg, chunk_size)
     for j, key in enumerate(spec.keys):  # each key alone, so that the message names it
-        for v in spec.bounds[j]:  # every grid value / both ends of a range
+        for v in spec.bounds[j]:  # see `SweepSpec.bounds`
             try:
                 scenario_config(cfg, [key], [v])
             except ConfigError as e:

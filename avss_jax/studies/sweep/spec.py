@@ -37,7 +37,9 @@ class SweepSpec:
 
     - `mode`: `"grid"` or `"random"`; `method`, `seed`: of random sampling (else None);
     - `keys`: the swept keys, named like `--set` keys; `values`: the scenarios, shape (n, k);
-    - `bounds`: per key, the values to validate (every grid value, or a range's two ends);
+    - `bounds`: per key, the values to validate: every grid value of an axis of at most
+      `CHECK_ALL` values, else its smallest and largest (a parameter's checks are intervals), or
+      a range's two ends;
     - `chunk_size`: scenarios per chunk; `plot`: the two keys of the heatmaps (or fewer).
     """
 
@@ -152,7 +154,7 @@ def parse_spec(cfg: dict[str, Any], chunk_size: int | None = None) -> SweepSpec:
         if n > 10_000_000:
             raise ConfigError(f"sweep.grid: {n} scenarios is more than 1e7")
         values = np.array(list(itertools.product(*axes.values())), dtype=np.float64)
-        bounds = tuple(tuple(a) for a in axes.values())
+        bounds = tuple(_to_check(a) for a in axes.values())
     else:
         if "grid" in sw:
             raise ConfigError("sweep.grid: only for mode = 'grid' (this sweep is random)")
@@ -189,6 +191,15 @@ def parse_spec(cfg: dict[str, Any], chunk_size: int | None = None) -> SweepSpec:
         if p not in keys:
             raise ConfigError(f"sweep.plot: {p!r} is not a swept key (swept: {', '.join(keys)})")
     return SweepSpec(mode, keys, values, bounds, cs, method, seed, tuple(plot))
+
+
+CHECK_ALL = 64  # grid axes with more values are validated at their ends only
+
+
+def _to_check(axis) -> tuple[float, ...]:
+    """The values of a grid axis to validate (see `SweepSpec.bounds`)."""
+    axis = tuple(axis)
+    return axis if len(axis) <= CHECK_ALL else (min(axis), max(axis))
 
 
 def sample(method: str, n: int, lo: np.ndarray, hi: np.ndarray, seed: int) -> np.ndarray:
