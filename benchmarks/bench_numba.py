@@ -15,10 +15,13 @@ interleaved repeats (JAX, Numba, JAX, Numba, ...), and each ratio a ratio of tho
 both sides see the same load.
 
 - **one trajectory**: `avss_jax.simulate_jit` (what `avss run` uses, trajectory stored) and
-  `batch_loop.loop_metrics` (J only) against `numba_peer.pid_one` / `fbl_one`;
+  `sim.loop.run` keeping J alone (no trajectory) against `numba_peer.pid_one` / `fbl_one`;
 - **batch 4096** (one sprung mass per trajectory, 250-330 kg; the FBL's design model follows):
-  `batch_loop.batch_metrics` (the batch path) and `vmap(simulate)` (the sweep's path) against
-  `pid_batch` / `fbl_batch`.
+  `evaluate_batch` (the component-major loop a sweep chunk runs on each device), keeping J and
+  the status as the peer does (XLA drops the accumulators nothing reads: the loop's own speed),
+  and `vmap(simulate)` (a trajectory per row, stored) against `pid_batch` / `fbl_batch`. The
+  product's figure, `avss sweep` with every metric, steady and end to end, is
+  `bench_sweep_vs_numba`.
 
 Every parameter (plant, road, controller, reference) is an argument of the jitted function,
 traced as in `simulate_jit` and a sweep, never a constant that XLA could fold into the program
@@ -44,7 +47,7 @@ import numpy as np
 import equinox as eqx, jax, jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 import avss_jax as av
-from avss_jax.sim.batch_loop import loop_metrics
+from avss_jax.sim.loop import run
 from benchmarks import numba_peer as N
 from benchmarks.bench_trajectory import mass_J, mass_batch, scenario
 
@@ -80,14 +83,14 @@ def pairs(fns, reps):
 
 # Every parameter an argument (traced, as in `simulate_jit` and a sweep), not a constant XLA
 # could fold into the program: the Numba loop reads them at run time too.
-lm = eqx.filter_jit(lambda p, rd, c, rf: loop_metrics(p, rd, c, rf, sim, st)["J"])
+lm = eqx.filter_jit(lambda p, rd, c, rf: run(p, rd, c, rf, sim, st).metrics["J"])
 for name, c in (("pid", pid), ("fbl", fbl)):
     t0 = time.perf_counter(); numba_one(name); comp = time.perf_counter() - t0
     jax.block_until_ready(av.simulate_jit(plant, road, c, ref, sim))
     jax.block_until_ready(lm(plant, road, c, ref))
     t = pairs({
         "jax_simulate": lambda: jax.block_until_ready(av.simulate_jit(plant, road, c, ref, sim)),
-        "jax_loop_metrics": lambda: jax.block_until_ready(lm(plant, road, c, ref)),
+        "jax_loop_J": lambda: jax.block_until_ready(lm(plant, road, c, ref)),
         "numba": lambda: numba_one(name),
     }, reps1)
     Jj, sj = jax_J(c)
@@ -122,14 +125,14 @@ for name, c in (("pid", pid), ("fbl", fbl)):
     t0 = time.perf_counter(); Jn, sn = nb(); comp_nb = time.perf_counter() - t0
     Jnew, snew = (np.asarray(a) for a in fn(ms, *args))
     Jold, sold = (np.asarray(a) for a in fo(ms, *args)) if full_paths else (Jnew, snew)
-    fns = {"jax_batch_metrics": lambda: jax.block_until_ready(fn(ms, *args)), "numba_prange": nb}
+    fns = {"jax_evaluate_batch": lambda: jax.block_until_ready(fn(ms, *args)), "numba_prange": nb}
     if full_paths:
         fns["jax_vmap_simulate"] = lambda: jax.block_until_ready(fo(ms, *args))
     t = pairs(fns, repsB)
     dJ = np.abs(Jnew - Jn)
     out[f"batch/{name}"] = {
         "time_s": t, "traj_per_s": {k: B / v["median"] for k, v in t.items()},
-        "compile_s": {"jax_batch_metrics": comp_new, "numba_first_call": comp_nb},
+        "compile_s": {"jax_evaluate_batch": comp_new, "numba_first_call": comp_nb},
         "shards": len(fn(ms, *args)[0].sharding.device_set),
         "dJ_max": float(dJ.max()), "n_dJ_over_1e-8": int((dJ > 1e-8).sum()),
         "dJ_jax_paths_max": float(np.abs(Jnew - Jold).max()) if full_paths else None,
@@ -178,13 +181,13 @@ def run(quick: bool = True) -> dict:
         for name in ("pid", "fbl"):
             one = res[f"one/{name}"]
             t = one["time_s"]
-            nb, js, jl = (t[k]["median"] for k in ("numba", "jax_simulate", "jax_loop_metrics"))
+            nb, js, jl = (t[k]["median"] for k in ("numba", "jax_simulate", "jax_loop_J"))
             rows.append(
                 (
                     f"numba/{name}",
-                    f"one trajectory (ms), {tag}: jax simulate | loop_metrics | numba",
+                    f"one trajectory (ms), {tag}: jax simulate | loop (J) | numba",
                     f"{js * 1e3:.2f} | {jl * 1e3:.2f} | {nb * 1e3:.2f}",
-                    f"jax/numba x{js / nb:.1f} (simulate), x{jl / nb:.1f} (loop_metrics); "
+                    f"jax/numba x{js / nb:.1f} (simulate), x{jl / nb:.1f} (loop, J); "
                     f"|dJ| {one['dJ']:.1e}"
                     + (
                         f"; chaos (x0 + 1e-15) {one['fbl_chaos_dJ']:.1e}; |dJ| a=0 "
@@ -196,15 +199,15 @@ def run(quick: bool = True) -> dict:
             )
             b = res[f"batch/{name}"]
             tp = b["traj_per_s"]
-            ratio = tp["jax_batch_metrics"] / tp["numba_prange"]
+            ratio = tp["jax_evaluate_batch"] / tp["numba_prange"]
             vs = tp.get("jax_vmap_simulate")
             vs_s = f"{vs:.0f}" if vs else "-"
             rows.append(
                 (
                     f"numba/{name}",
                     f"batch {res['B']} traj/s on {res['devices']} dev, {tag}: "
-                    "jax batch | vmap simulate | numba",
-                    f"{tp['jax_batch_metrics']:.0f} | {vs_s} | {tp['numba_prange']:.0f}",
+                    "jax evaluate_batch | vmap simulate | numba",
+                    f"{tp['jax_evaluate_batch']:.0f} | {vs_s} | {tp['numba_prange']:.0f}",
                     f"jax/numba x{ratio:.2f}"
                     + (f" (x{vs / tp['numba_prange']:.2f} vmap simulate)" if vs else "")
                     + f"; |dJ| max {b['dJ_max']:.1e} ({b['n_dJ_over_1e-8']} over 1e-8)",

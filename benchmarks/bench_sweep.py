@@ -10,8 +10,8 @@ chunk (batch) sizes 1 .. 16384, on 1 vs 2 host devices, and the peak memory and 
   `ChunkRunner`). Sizes 1, 16, 256, 1024, 4096, 16384 (full) or 1, 256, 4096 (quick). Per size:
   the first chunk (compile + run) and the median of the next ones
   (steady state); runs/s = B x 2 controllers / steady chunk time. The horizon is shortened (1 s
-  full, 0.2 s quick) so that a 16384-scenario chunk fits in memory: a chunk keeps its whole
-  trajectories (about 1 MB per scenario at the 5 s horizon); runs/s scale as 1/horizon.
+  full, 0.2 s quick) to keep the run short; runs/s scale as 1/horizon (a chunk stores no
+  trajectory, so its memory does not depend on the horizon).
 - **Memory.** `avss sweep configs/sweep_random.toml --set sweep.n=100000` in a fresh process;
   peak RSS from `resource.getrusage(RUSAGE_CHILDREN)` of a wrapper that runs only it. Full mode
   uses the full 5 s horizon (tens of minutes on 2 cores); quick mode 0.05 s.
@@ -90,7 +90,7 @@ def throughput(n_devices: int, sizes, t_final: float, repeats: int) -> dict:
     return {int(k): v for k, v in json_line(p.stdout, p.stderr).items()}
 
 
-def memory_100k(t_final: float, n: int = 100_000, chunk_size: int = 256) -> dict:
+def memory_100k(t_final: float, n: int = 100_000, chunk_size: int = 4096) -> dict:
     """Peak RSS and wall time of `avss sweep` over `n` random scenarios (fresh process)."""
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as d:
         cmd = [

@@ -268,10 +268,14 @@ def run(quick: bool = True) -> dict:
             res = raw[name] = compare(name, n, repeats, work)
             s, e = res["steady_per_s"], res["end_to_end_per_s"]
             ratio, ratio_e = s["sweep"] / s["numba"], e["sweep"] / e["numba"]
-            eq = "" if name != "pid" else (
-                f"; |dJ| max {res['dJ_max']:.1e} ({res['n_dJ_over_1e-8']} over 1e-8) on the "
-                f"{n - res['n_sensitive']} rows where J moves < 1e-10 under ms (1 + 1e-14) "
-                f"({res['dJ_max_all_rows']:.1e} on all)"
+            eq = (
+                ""
+                if name != "pid"
+                else (
+                    f"; |dJ| max {res['dJ_max']:.1e} ({res['n_dJ_over_1e-8']} over 1e-8) on the "
+                    f"{n - res['n_sensitive']} rows where J moves < 1e-10 under ms (1 + 1e-14) "
+                    f"({res['dJ_max_all_rows']:.1e} on all)"
+                )
             )
             rows.append(
                 (

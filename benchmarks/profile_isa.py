@@ -5,10 +5,10 @@ the `isa/*` rows of docs/performance.md#benchmarks (explained in docs/performanc
 
 For each setting, the SSE4.2 cap (`AVSS_XLA_ISA=SSE4_2`, `_runtime`) and avss_jax's native
 default (XLA compiles for this CPU), one child process (every core a host device and a Numba thread, as in
-`bench_numba`) compiles `batch_loop.batch_metrics` for B sprung masses (default 4096, the
+`bench_numba`) compiles `evaluate_batch` (J only) for B sprung masses (default 4096, the
 benchmark's 5 s loop, every parameter traced) with XLA's LLVM IR dumped, and reports:
 
-- **traj/s**, interleaved, of `batch_metrics`, of the same program with each `jnp.sqrt` of
+- **traj/s**, interleaved, of that loop, of the same program with each `jnp.sqrt` of
   `avss_jax.model.plant` replaced by a multiply-add (not the physics: what the loop would give if its
   square roots cost nothing, so an upper bound on any faster `sqrt`), and of the Numba `prange`
   peer (`numba_peer.Peer`);
@@ -64,7 +64,7 @@ peer = N.Peer(plant, road, ref, sim, ctrls["pid"], ctrls["fbl"])
 ms_np = np.asarray(ms)
 peer.batch(name, ms_np)
 fns = {
-    "jax_batch_metrics": lambda: jax.block_until_ready(fn(ms, *args)),
+    "jax_loop": lambda: jax.block_until_ready(fn(ms, *args)),
     "jax_sqrt_free": lambda: jax.block_until_ready(fn_free(ms, *args)),
     "numba_prange": lambda: peer.batch(name, ms_np),
 }
@@ -115,7 +115,7 @@ def profile(names=("pid", "fbl"), B: int = 4096) -> list[dict]:
         for isa in ("sse4_2", "native"):
             r = child(name, B, isa)
             tp, k = r["traj_per_s"], r["kernels"]
-            jax_, free, nb = tp["jax_batch_metrics"], tp["jax_sqrt_free"], tp["numba_prange"]
+            jax_, free, nb = tp["jax_loop"], tp["jax_sqrt_free"], tp["numba_prange"]
             (ts, tv), (es, ev) = k["sqrt"]["tiled"], k["sqrt"]["elemental"]
             r["row"] = (
                 f"isa/{name}",

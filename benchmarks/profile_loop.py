@@ -5,8 +5,8 @@
 Runs the workload-b closed loop (`bench_trajectory.scenario`, J per sprung mass) for a batch of
 `B` on a 0.5 s horizon under `jax.profiler.trace`, then prints the XLA kernels (thunks) by total
 time: the `while` is the whole loop, the fusions inside it are the per-step kernels. With `batch`,
-the loop is `avss_jax.sim.batch_loop.batch_metrics` (component-major state, J in the carry) instead of
-`vmap(simulate)`. Every parameter is a traced argument, as in a sweep. A loop small enough for
+the loop is `evaluate_batch` (component-major state, the metrics in the carry; J kept) instead
+of `vmap(simulate)`. Every parameter is a traced argument, as in a sweep. A loop small enough for
 XLA's small-loop call (`avss_jax._runtime.configure_loops`: one trajectory, a batch of up to a
 few hundred) shows as one `call`; add
 `--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024` to `XLA_FLAGS` to see

@@ -21,6 +21,7 @@ import time
 import traceback
 
 MODULES = [
+    "bench_sweep_vs_numba",
     "bench_numba",
     "profile_isa",
     "bench_trajectory",
@@ -149,6 +150,7 @@ def main(argv=None) -> int:
         order = {n: i for i, n in enumerate(MODULES)}  # the table's order, merged or not
         results["workloads"] = dict(sorted(results["workloads"].items(), key=lambda kv: order.get(kv[0], 99)))
         _write(args.out, results)  # partial results survive an interrupted run
+    results["headline"] = headline(results)
     if args.merge:
         results["merged"][-1]["wall_s"] = time.perf_counter() - t_all
         results["merged"][-1]["load_avg_end"] = os.getloadavg()
@@ -165,6 +167,26 @@ def main(argv=None) -> int:
     print(f"\ntotal {results['total_wall_s']:.0f} s; wrote {args.out}")
     _write(args.out, results)
     return 0
+
+
+def headline(results: dict) -> dict | None:
+    """The headline ratio: `avss sweep` against the Numba peer on the same scenarios, steady and
+    end to end, per controller (`bench_sweep_vs_numba`); None when it did not run."""
+    raw = results.get("workloads", {}).get("bench_sweep_vs_numba", {}).get("raw", {})
+    if "pid" not in raw:
+        return None
+    out = {"what": "avss sweep scenarios/s over the Numba prange peer's, same scenarios, same cores"}
+    for name in ("pid", "fbl"):
+        s, e = raw[name]["steady_per_s"], raw[name]["end_to_end_per_s"]
+        out[name] = {
+            "steady_x": s["sweep"] / s["numba"],
+            "end_to_end_x": e["sweep"] / e["numba"],
+            "steady_per_s": s,
+            "n": raw[name]["n"],
+            "devices": raw[name]["n_devices"],
+        }
+    out["pid"]["equal_J_max_abs_diff"] = raw["pid"]["dJ_max"]
+    return out
 
 
 def _write(path, results):

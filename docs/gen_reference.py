@@ -281,7 +281,12 @@ SWEEP_KEYS = {  # key: (type, default, bound, meaning)
     "method": ("string", '`"lhs"`', "one of uniform, lhs", "i.i.d. `uniform` or Latin hypercube sampling"),
     "n": ("integer", "required (random)", "1 to 1e7", "number of random scenarios"),
     "seed": ("integer", "`0`", ">= 0", "seed of the random scenarios"),
-    "chunk_size": ("integer", "`256`", ">= 1", "scenarios per compiled, vmapped chunk (bounds the memory)"),
+    "chunk_size": (
+        "integer",
+        "`4096`",
+        ">= 1",
+        "scenarios per compiled chunk (the unit of resuming and progress)",
+    ),
     "plot": (
         "list of strings",
         "the first two swept keys",

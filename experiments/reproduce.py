@@ -88,10 +88,11 @@ SECTIONS = (
     "tunerandom",
     "bode",
     "perf",
+    "headline",
     "sweepbench",
 )
 # rendered from committed files only (machine-dependent timings, not re-measured): cheap
-FILE_SECTIONS = ("perf", "sweepbench")
+FILE_SECTIONS = ("perf", "headline", "sweepbench")
 ROOT = published.ROOT
 CONFIGS = os.path.join(ROOT, "configs")
 BENCH_RESULTS = os.path.join(ROOT, "benchmarks", "results.json")
@@ -962,6 +963,32 @@ def section_perf(out: str, results: dict, path: str = BENCH_RESULTS) -> str:
     return "\n".join(lines)
 
 
+def section_headline(out: str, results: dict, path: str = BENCH_RESULTS) -> str:
+    """The README's performance line: `avss sweep` against the hand-written Numba loop on the
+    same scenarios (`results.json`'s `headline`, from `bench_sweep_vs_numba`)."""
+    with open(path) as f:
+        r = json.load(f)
+    h = r.get("headline")
+    if not h:
+        return (
+            "No `avss sweep` / Numba figure in `benchmarks/results.json`: `python -m benchmarks.run --quick`."
+        )
+    p, b = h["pid"], h["fbl"]
+    results["headline"] = {
+        k: {"steady_x": h[k]["steady_x"], "end_to_end_x": h[k]["end_to_end_x"]} for k in ("pid", "fbl")
+    }
+    return (
+        f"`avss sweep` against the same closed loop hand-written with Numba (`prange` over the "
+        f"scenarios), {p['n']} sprung masses under the eq (5) bump, 5 s, on the {p['devices']} cores "
+        f"of the benchmark machine ({r.get('date', '?')[:10]}): **x{p['steady_x']:.2f} (PID), "
+        f"x{b['steady_x']:.2f} (FBL)** the Numba loop's scenarios/s in the sweep's steady chunks, with "
+        f"every metric of a row; x{p['end_to_end_x']:.2f} and x{b['end_to_end_x']:.2f} end to end "
+        f"(import, compilation and writing included). The PID's J equals Numba's to "
+        f"{p['equal_J_max_abs_diff']:.0e}. Details and every other figure: "
+        "[Performance](docs/performance.md)."
+    )
+
+
 def section_sweepbench(out: str, results: dict, path: str = BENCH_SWEEP) -> str:
     """Sweep throughput and the 100k-scenario sweep's memory, rendered from the committed
     `benchmarks/sweep_full.json` (`python -m benchmarks.bench_sweep --json ...`, full mode)."""
@@ -1004,7 +1031,7 @@ def section_sweepbench(out: str, results: dict, path: str = BENCH_SWEEP) -> str:
     lines += [
         "",
         f"First chunk (compile + run) {min(first):.0f}-{max(first):.0f} s; peak RSS "
-        f"{min(rss) / 1024:.1f}-{max(rss) / 1024:.1f} GiB (a chunk keeps its trajectories). "
+        f"{min(rss) / 1024:.1f}-{max(rss) / 1024:.1f} GiB. "
         f"J on 1 vs {devs[-1]} devices differs by up to {raw['max_rel_diff_J_1_vs_2_dev']:.2g} relative.",
     ]
     mem = raw.get("memory_100k")
@@ -1061,6 +1088,7 @@ RUNNERS = {
     "tunerandom": section_tunerandom,
     "bode": section_bode,
     "perf": section_perf,
+    "headline": section_headline,
     "sweepbench": section_sweepbench,
 }
 

@@ -42,7 +42,11 @@ def _check(got, want):
     for k in want:
         a, b = np.asarray(got[k]), np.asarray(want[k])
         assert a.dtype == b.dtype, (k, a.dtype, b.dtype)
-        assert np.allclose(a.astype(float), b.astype(float), rtol=RTOL, atol=1e-300, equal_nan=True), (k, a, b)
+        assert np.allclose(a.astype(float), b.astype(float), rtol=RTOL, atol=1e-300, equal_nan=True), (
+            k,
+            a,
+            b,
+        )
 
 
 CASES = {
@@ -135,7 +139,12 @@ def test_other_solvers_batch_through_vmap():
     layout's outputs; it agrees with the inlined RK4 batch to the solvers' difference."""
     ms = jnp.array([250.0, 330.0])
     p = dataclasses.replace(PLANT, ms=ms)
-    axes = (av.batch_axes(p, lambda q: q.ms), av.batch_axes(av.Bump()), av.batch_axes(av.PID()), av.batch_axes(REF))
+    axes = (
+        av.batch_axes(p, lambda q: q.ms),
+        av.batch_axes(av.Bump()),
+        av.batch_axes(av.PID()),
+        av.batch_axes(REF),
+    )
     sims = (SIM, dataclasses.replace(SIM, solver="rk4_diffrax"))
     a, b = (
         jax.jit(lambda p, s=s: run(p, av.Bump(), av.PID(), REF, s, ST, batch=2, axes=axes))(p) for s in sims

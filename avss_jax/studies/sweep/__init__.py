@@ -22,7 +22,7 @@ Full grid (the Cartesian product; the last key varies fastest)::
 
     [sweep]
     mode = "grid"
-    chunk_size = 256                      # optional, scenarios per chunk (default 256)
+    chunk_size = 4096                     # optional, scenarios per chunk (default 4096)
     [sweep.grid]
     "road.V" = [10.0, 20.0, 30.0]         # an explicit list ...
     "road.a" = { start = 0.02, stop = 0.14, num = 7 }   # ... or numpy.linspace(start, stop, num)

@@ -23,7 +23,7 @@ from ...config import ConfigError, apply_set, key_class, resolve
 from ...model.schema import keys_of
 
 FORMAT_VERSION = 1  # of the stored chunks; part of `spec_hash`
-DEFAULT_CHUNK_SIZE = 256
+DEFAULT_CHUNK_SIZE = 4096  # a chunk stores no trajectory: its memory is small
 MODES = ("grid", "random")
 METHODS = ("uniform", "lhs")
 _SPEC_KEYS = ("mode", "grid", "ranges", "method", "n", "seed", "chunk_size", "plot")
