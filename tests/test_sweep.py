@@ -579,3 +579,24 @@ def test_one_process_flag_and_help(ref, tmp_path, capsys):
 
     assert f"heartbeat {HEARTBEAT_TIMEOUT_S} s" in text and f"connect {INIT_TIMEOUT_S} s" in text
     assert f"shutdown {SHUTDOWN_TIMEOUT_S} s" in text
+
+
+def test_binned_heatmap_cell_is_the_worst_of_its_points():
+    """Above `SCATTER_MAX` points a random sweep's heatmap is binned: each cell holds the largest
+    finite value of the points in it (the smallest for the pass/fail code), NaN where none."""
+    from avss_jax.cli import plotting_sweep as ps
+
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(250, 450, 5000), rng.uniform(0.02, 0.14, 5000)
+    v = rng.normal(size=5000)
+    v[::7] = np.nan
+    Z, ext = ps._binned(x, y, v)
+    assert ext == (x.min(), x.max(), y.min(), y.max())
+    ix = np.minimum(((x - x.min()) / (x.max() - x.min()) * ps.BINS).astype(int), ps.BINS - 1)
+    iy = np.minimum(((y - y.min()) / (y.max() - y.min()) * ps.BINS).astype(int), ps.BINS - 1)
+    for a, b in [(0, 0), (ps.BINS - 1, ps.BINS - 1), (10, 37), (40, 5)]:
+        m = (ix == a) & (iy == b) & np.isfinite(v)
+        want = v[m].max() if m.any() else np.nan
+        np.testing.assert_equal(Z[b, a], want)
+    Zmin, _ = ps._binned(x, y, np.where(np.isnan(v), 0.0, v), worst=False)
+    assert np.nanmin(Zmin) == np.min(np.where(np.isnan(v), 0.0, v))

@@ -4,7 +4,8 @@ returns and writes PNGs.
 - `heatmap_<metric>.png`: J, the tracking metrics (rise time, overshoot), comfort (body
   acceleration RMS) and travel over the two plot keys (`sweep.plot`), one panel per controller on
   a shared colour scale. A grid sweep is drawn cell by cell (the worst value over any other swept
-  keys); a random sweep as points coloured by the metric. Runs that failed (diverged, travel
+  keys); a random sweep as points coloured by the metric, or, above `SCATTER_MAX` points a
+  panel, as a `BINS` x `BINS` image of the worst value in each cell. Runs that failed (diverged, travel
   limit, ...) are marked with a black cross. With one swept key the "heatmaps" are curves.
 - `heatmap_pass_fail.png`: meets the requirements (rise time and overshoot), misses them, or the
   run failed; for a grid with other swept keys, the fraction of passing scenarios in the cell.
@@ -92,6 +93,24 @@ def _grid_cells(cols, sel, kx, ky, values, reduce):
     return xs, ys, Z
 
 
+SCATTER_MAX = 20_000  # more points than this a panel: binned, not scattered (Agg draws each one)
+BINS = 64
+
+
+def _binned(x, y, v, worst: bool = True):
+    """The worst (largest, or smallest with `worst=False`) finite value of `v` in each cell of a
+    `BINS` x `BINS` grid over the range of `x` and `y`: `(Z, extent)` for `imshow`."""
+    x, y, v = (np.asarray(a, dtype=float) for a in (x, y, v))
+    edges = [(a.min(), a.max()) if a.size else (0.0, 1.0) for a in (x, y)]
+    idx = [
+        np.clip(((a - lo) / ((hi - lo) or 1.0) * BINS).astype(int), 0, BINS - 1)
+        for a, (lo, hi) in zip((x, y), edges)
+    ]
+    Z = np.full((BINS, BINS), np.nan)
+    (np.fmax if worst else np.fmin).at(Z, (idx[1], idx[0]), v)
+    return Z, (*edges[0], *edges[1])
+
+
 def _worst(v):
     v = np.asarray(v, dtype=float)
     v = v[~np.isnan(v)]
@@ -139,7 +158,11 @@ def heatmap(cols, plan, metric, label, path):
         else:
             x, y, v = cols[kx][sel], cols[ky][sel], shown[sel]
             good = np.isfinite(v)
-            mappable = ax.scatter(x[good], y[good], c=v[good], s=9, cmap="viridis", norm=norm)
+            if x.size > SCATTER_MAX:
+                Z, ext = _binned(x, y, v)
+                mappable = ax.imshow(Z, origin="lower", aspect="auto", extent=ext, cmap="viridis", norm=norm)
+            else:
+                mappable = ax.scatter(x[good], y[good], c=v[good], s=9, cmap="viridis", norm=norm)
             ax.plot(x[failed], y[failed], "kx", ms=5, label="run failed")
             ax.set(xlabel=kx, ylabel=ky)
         ax.set_title(name, fontsize=10)
@@ -170,7 +193,14 @@ def pass_fail_heatmap(cols, plan, path):
                 im = ax.imshow(Z, origin="lower", aspect="auto", cmap=PASS_CMAP, vmin=-0.5, vmax=2.5)
             _ticks(ax, xs, ys, kx, ky)
         else:
-            im = ax.scatter(cols[kx][sel], cols[ky][sel], c=code, s=9, cmap=PASS_CMAP, vmin=-0.5, vmax=2.5)
+            x, y = cols[kx][sel], cols[ky][sel]
+            if x.size > SCATTER_MAX:  # the worst outcome in each cell
+                Z, ext = _binned(x, y, code, worst=False)
+                im = ax.imshow(
+                    Z, origin="lower", aspect="auto", extent=ext, cmap=PASS_CMAP, vmin=-0.5, vmax=2.5
+                )
+            else:
+                im = ax.scatter(x, y, c=code, s=9, cmap=PASS_CMAP, vmin=-0.5, vmax=2.5)
             ax.set(xlabel=kx, ylabel=ky)
         ax.set_title(f"{name}: {int((code == 2).sum())}/{code.size} pass", fontsize=10)
     for ax in axes[0][1:]:

@@ -15,12 +15,15 @@ from .common import write_toml
 from .sweep_store import OUTPUTS, TMP_NAME
 
 
-def _cell(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
+def _cells(a) -> list[str]:
+    """A column's values as CSV cells: floats by `repr` (they round-trip; `nan`, `inf`), booleans
+    as `true` / `false`, anything else by `str`; one conversion per column, not per cell."""
+    a = np.asarray(a)
+    if a.dtype == bool:
+        return ["true" if v else "false" for v in a.tolist()]
+    if a.dtype.kind == "f":
+        return list(map(float.__repr__, a.astype(float).tolist()))
+    return list(map(str, a.tolist()))
 
 
 def write_csv(path: str, cols: dict, block: int = 4096) -> None:
@@ -32,8 +35,7 @@ def write_csv(path: str, cols: dict, block: int = 4096) -> None:
         w = csv.writer(f)
         w.writerow(names)
         for start in range(0, n, block):
-            lists = [cols[k][start : start + block].tolist() for k in names]
-            w.writerows([_cell(v) for v in row] for row in zip(*lists))
+            w.writerows(zip(*(_cells(cols[k][start : start + block]) for k in names)))
 
 
 def write_parquet(path: str, cols: dict) -> None:
