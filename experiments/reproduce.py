@@ -974,13 +974,14 @@ def section_headline(out: str, results: dict, path: str = BENCH_RESULTS) -> str:
             "No `avss sweep` / Numba figure in `benchmarks/results.json`: `python -m benchmarks.run --quick`."
         )
     p, b = h["pid"], h["fbl"]
+    date = r.get("workloads", {}).get("bench_sweep_vs_numba", {}).get("date") or r.get("date", "?")
     results["headline"] = {
         k: {"steady_x": h[k]["steady_x"], "end_to_end_x": h[k]["end_to_end_x"]} for k in ("pid", "fbl")
     }
     return (
         f"`avss sweep` against the same closed loop hand-written with Numba (`prange` over the "
         f"scenarios), {p['n']} sprung masses under the eq (5) bump, 5 s, on the {p['devices']} cores "
-        f"of the benchmark machine ({r.get('date', '?')[:10]}): **x{p['steady_x']:.2f} (PID), "
+        f"of the benchmark machine ({date[:10]}): **x{p['steady_x']:.2f} (PID), "
         f"x{b['steady_x']:.2f} (FBL)** the Numba loop's scenarios/s in the sweep's steady chunks, with "
         f"every metric of a row; x{p['end_to_end_x']:.2f} and x{b['end_to_end_x']:.2f} end to end "
         f"(import, compilation and writing included). The PID's J equals Numba's to "
