@@ -20,9 +20,15 @@ of Table 2, then the exact FBL with its fast poles), chunks of 4096.
   and the status only: the sweep's rows carry every metric of `metrics.json`.
 
 The two alternate (Numba, sweep, Numba, sweep, ...) so that both see the same load; each figure
-is a median over those repeats and each ratio a ratio of medians. **Equal J**: the PID loop is not
-chaotic, so every row's J of the sweep equals Numba's to 1e-8; the FBL loop under the bump is
-chaotic (see `bench_numba`), so only its statuses are counted.
+is a median over those repeats and each ratio a ratio of medians. **Equal J**: where a loop is
+itself sensitive (J moves by more than 1e-10 when ms moves by 1e-14, relative; measured with the
+peer, untimed), no second implementation can match it but bit for bit: the PID loop is so at a
+few masses (a saturation or travel switching near a threshold), the FBL under the bump almost
+everywhere (see `bench_numba`). Equal J is judged on the other rows, to 1e-8.
+
+**Profile**: in one process, interleaved, the sweep's chunk (`ChunkRunner`), the same loop
+keeping only J (XLA drops the accumulators nothing reads) and Numba: what the loop costs, and
+what the online metrics add.
 
 `run(quick) -> dict` (for `benchmarks.run`): `rows`, `targets`, `raw`.
 """
@@ -43,11 +49,14 @@ from . import ROOT, isa_env, json_line, run_child, target
 
 CONFIG = os.path.join(ROOT, "configs", "sweep_mass.toml")
 CHUNK = 4096
+PEER = os.path.join(ROOT, "benchmarks", "numba_peer.py")
 
 _NUMBA = r"""
-import json, sys, time
+import importlib.util, json, sys, time
 import numpy as np
-from benchmarks import numba_peer as N
+spec = importlib.util.spec_from_file_location("numba_peer", sys.argv[6])  # not via `benchmarks`,
+N = importlib.util.module_from_spec(spec)  # whose __init__ sets up JAX
+spec.loader.exec_module(N)
 d = np.load(sys.argv[1])
 name, chunk = sys.argv[3], int(sys.argv[4])
 ms = d["ms"]
@@ -158,7 +167,7 @@ def _numba(inputs: str, out: str, name: str, perturbed: bool = False) -> dict:
     env = dict(os.environ)
     t0 = time.perf_counter()
     p = subprocess.run(
-        [sys.executable, "-c", _NUMBA, inputs, out, name, str(CHUNK), "1" if perturbed else "0"],
+        [sys.executable, "-c", _NUMBA, inputs, out, name, str(CHUNK), "1" if perturbed else "0", PEER],
         capture_output=True, text=True, cwd=ROOT, env=env, timeout=3600,
     )  # fmt: skip
     wall = time.perf_counter() - t0
