@@ -79,3 +79,16 @@ def peak_rss_mb() -> float:
 def target(name: str, value: float, goal: float, higher_is_better: bool = True) -> dict:
     met = bool(value >= goal) if higher_is_better else bool(value <= goal)
     return {"name": name, "value": float(value), "target": float(goal), "met": met}
+
+
+def main_quick(run) -> None:
+    """`python -m benchmarks.MODULE [--quick]`: print the rows and targets of `run(quick)`."""
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    out = run(ap.parse_args().quick)
+    for r in out["rows"]:
+        print(*r, sep="  ")
+    for t in out.get("targets", []):
+        print(t)

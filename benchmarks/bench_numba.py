@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import json
 
-from . import isa_env, run_child, target
+from . import isa_env, main_quick, run_child, target
 
 _CHILD = r"""
 import json, os, statistics, sys, time
@@ -223,12 +223,4 @@ def run(quick: bool = True) -> dict:
 
 
 if __name__ == "__main__":
-    import argparse
-
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
-    out = run(ap.parse_args().quick)
-    for r in out["rows"]:
-        print(*r, sep="  ")
-    for t in out["targets"]:
-        print(t)
+    main_quick(run)

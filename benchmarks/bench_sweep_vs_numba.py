@@ -45,7 +45,7 @@ import tomllib
 
 import numpy as np
 
-from . import ROOT, isa_env, json_line, run_child, target
+from . import ROOT, isa_env, json_line, main_quick, run_child, target
 
 CONFIG = os.path.join(ROOT, "configs", "sweep_mass.toml")
 CHUNK = 4096
@@ -316,12 +316,4 @@ def run(quick: bool = True) -> dict:
 
 
 if __name__ == "__main__":
-    import argparse
-
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true")
-    out = run(ap.parse_args().quick)
-    for r in out["rows"]:
-        print(*r, sep="  ")
-    for t in out["targets"]:
-        print(t)
+    main_quick(run)

@@ -171,6 +171,21 @@ def nonfinite_from(squares, y, k_fail):
     return jnp.where(jnp.any(bad), jnp.argmax(bad), n)
 
 
+def verdicts(rise_w, over_w, settings, status, k_fail) -> dict:
+    """The requirement verdicts of a run (rise and overshoot of its worst step against
+    `settings`, false for a failed run), its `status` and `k_fail`: the last entries of the
+    metrics dict, shared by `compute_metrics` and the loop's online metrics."""
+    meets_rise = (rise_w <= settings.rise_max) & (status == 0)
+    meets_over = (over_w <= settings.overshoot_max) & (status == 0)
+    return {
+        "meets_rise": meets_rise,
+        "meets_overshoot": meets_over,
+        "meets_requirements": meets_rise & meets_over,
+        "status": status,
+        "k_fail": k_fail,
+    }
+
+
 def compute_metrics(
     sol, plant: PlantParams, reference: StepSequence, settings: MetricSettings, t_final: float
 ) -> dict[str, Array]:
@@ -205,12 +220,9 @@ def compute_metrics(
     valid = jnp.arange(sol.t.shape[0]) < k_fail
     rise, over, sse = step_metrics(sol.t, sol.y, reference, t_final, settings.step_window, valid=valid)
     rise_w, over_w, sse_w = _nanmax(rise), _nanmax(over), _nanmax(sse)
-    meets_rise = rise_w <= settings.rise_max
-    meets_over = over_w <= settings.overshoot_max
-    ok = status == 0
     m = {
         "J": _masked_mean(err, valid),  # = performance_index on the valid samples
-        "J_partial": ~ok,
+        "J_partial": status != 0,
         "rise_time_s": rise_w,
         "overshoot_pct": over_w,
         "steady_state_error_pct": sse_w,
@@ -230,11 +242,7 @@ def compute_metrics(
         "settle_dev": settle_deviation(
             sol.t, sol.y, sol.y_ref, sol.w, reference, t_final, settings.settle_delay, valid=valid
         ),
-        "meets_rise": meets_rise & ok,
-        "meets_overshoot": meets_over & ok,
-        "meets_requirements": meets_rise & meets_over & ok,
-        "status": status,
-        "k_fail": k_fail,
+        **verdicts(rise_w, over_w, settings, status, k_fail),
     }
     for k in ("n_g_floor", "n_saturated"):
         m[k] = jnp.asarray(sol.counters.get(k, 0))

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ..model.comfort import wk_sos
-from .metrics import step_windows
+from .metrics import step_windows, verdicts
 from .simulator import Status
 
 _EPS = 1e-12  # the window edges' tolerance of `metrics.step_metrics`
@@ -224,13 +224,10 @@ def finish(ctx, acc, settings, status, k_fail, counters):
     reached = ctx["last"] < k_fail  # the window's last sample is valid
     sse = jnp.where(ok_step & reached, 100 * jnp.abs(tail_mean - ctx["y1"]) / ctx["mag"], nan)
     rise_w, over_w, sse_w = _nanmax(rise), _nanmax(over), _nanmax(sse)
-    meets_rise = rise_w <= settings.rise_max
-    meets_over = over_w <= settings.overshoot_max
-    ok = status == Status.OK
     y_peak = peak(acc["y_peak"])
     m = {
         "J": mean(acc["J"]),
-        "J_partial": ~ok,
+        "J_partial": status != 0,
         "rise_time_s": rise_w,
         "overshoot_pct": over_w,
         "steady_state_error_pct": sse_w,
@@ -247,11 +244,7 @@ def finish(ctx, acc, settings, status, k_fail, counters):
         "travel_rms": jnp.sqrt(mean(acc["y2"])),
         "travel_limit_use": y_peak / settings.y_max,
         "settle_dev": jnp.where(acc["settle_any"], acc["dev"], nan),
-        "meets_rise": meets_rise & ok,
-        "meets_overshoot": meets_over & ok,
-        "meets_requirements": meets_rise & meets_over & ok,
-        "status": status,
-        "k_fail": k_fail,
+        **verdicts(rise_w, over_w, settings, status, k_fail),
     }
     for key in ("n_g_floor", "n_saturated"):
         m[key] = jnp.broadcast_to(jnp.asarray(counters.get(key, 0)), status.shape)
