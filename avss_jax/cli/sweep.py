@@ -162,9 +162,16 @@ def _first_line(e: BaseException) -> str:
 def _abort(code: int, msg: str) -> None:
     """End a process of a multi-process run now: one line, then `os._exit`, which skips JAX's
     exit-time shutdown barrier (it would wait `SHUTDOWN_TIMEOUT_S` for a dead peer, then abort
-    with a C++ stack trace). The kernel releases the folder lock."""
+    with a C++ stack trace). The kernel releases the folder lock. XLA's own threads log to the
+    same stderr as the peer goes away (the coordination service's "Socket closed"), so stderr is
+    pointed at /dev/null first and the line written, in one call, to a copy of it: the line is
+    the last the user sees."""
     sys.stdout.flush()
-    print(msg, file=sys.stderr, flush=True)
+    sys.stderr.flush()
+    err = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    os.write(err, (msg + "\n").encode())
     os._exit(code)
 
 
