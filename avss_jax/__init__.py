@@ -77,6 +77,7 @@ _EXPORTS = {
     "SkyFBL": ".controllers.fbl_sky",
     "NNFBL": ".controllers.nnfbl",
     "NNFBLContinuous": ".controllers.nnfbl_continuous",
+    "NNTwoDOF": ".controllers.nnfbl_2dof",
     "NPC": ".controllers.npc",
     # ensembles, sweeps, tuning, identification
     "EnsembleSettings": ".sim.ensemble",
@@ -155,6 +156,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .controllers.fbl import lie_derivatives as lie_derivatives
     from .controllers.fbl_sky import SkyFBL as SkyFBL
     from .controllers.nnfbl import NNFBL as NNFBL
+    from .controllers.nnfbl_2dof import NNTwoDOF as NNTwoDOF
     from .controllers.nnfbl_continuous import NNFBLContinuous as NNFBLContinuous
     from .controllers.npc import NPC as NPC
     from .controllers.pid import PID as PID

@@ -163,8 +163,15 @@ MEANINGS: dict[str, dict[str, str]] = {
         "saturate": "clip `u` to `±u_max`",
         "u_max": "input limit",
     },
+    "NNTwoDOFConfig": {
+        "model_file": 'Lie-derivative networks (`avss identify` with `identify.kind = "lie"`, or the '
+        "`networks/` that `avss tune` with `tune.train` writes), relative to the config file",
+        "networks": 'the terms the networks give: `"f"` (`Lf^4 y`), `"g"` (`Lg Lf^3 h`); the others '
+        "are the design model's",
+    },
     "TuneConfig": {
-        "controller": "name of the `fbl`, `fbl_sky` or `fbl_2dof` controller to tune (default: the only one)",
+        "controller": "name of the `fbl`, `fbl_sky`, `fbl_2dof` or `nnfbl_2dof` controller to tune "
+        "(default: the only one)",
         "factors": "pole parameterisation, one factor per real pole (`real`) or conjugate pair (`pair`)",
         "s_max": "speed bound of the poles, rad/s (0: none)",
         "iterations": "optimiser steps",
@@ -174,7 +181,7 @@ MEANINGS: dict[str, dict[str, str]] = {
         "schedule": "step-size schedule",
         "patience": "stop after this many iterations without a better feasible iterate (0: never)",
         "prefilter": "tune the prefilter pole too",
-        "sky": "tune the `sky` gain of a `fbl_sky` / `fbl_2dof` controller too",
+        "sky": "tune the `sky` gain of a `fbl_sky` / `fbl_2dof` / `nnfbl_2dof` controller too",
         "members": "bumps per scenario in the objective, start and speed jittered",
         "jitter_t_start": "jitter of the bump's start, s",
         "jitter_V": "relative jitter of the speed",
@@ -182,6 +189,10 @@ MEANINGS: dict[str, dict[str, str]] = {
         "seed": "seed of the jitter (the validation uses `seed + 1`)",
         "scenarios": "the tuning grid `[tune.scenarios]` (absent: the config's own scenario)",
         "holdout": "the held-out grid `[tune.holdout]` (absent: none)",
+        "train": 'the Lie networks of an `nnfbl_2dof` controller whose weights are tuned too (`"f"`, '
+        '`"g"`; needs `gradient = "reverse"`)',
+        "net_step": "the weights' step relative to the poles': weights = identified + `net_step` x "
+        "the optimiser's parameter",
     },
     "ScenarioGrid": {
         "V": "speeds, m/s (absent: the config's `road.V`)",
@@ -313,7 +324,7 @@ PROBES = {
     "strs": [["?"]],
     "poles": [[], [1.0]],
 }
-MODEL_FILES = {"nnfbl": "table3", "npc": "rich", "nnfbl_continuous": "lie"}
+MODEL_FILES = {"nnfbl": "table3", "npc": "rich", "nnfbl_continuous": "lie", "nnfbl_2dof": "lie"}
 
 
 def meaning(cls, field: str) -> str:

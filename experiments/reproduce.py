@@ -30,6 +30,9 @@ Sections:
   the exact plant with SciPy's DOP853 (rtol 1e-13), restarted at every sample and at the bump's
   kinks; the block gives the largest travel difference at `sim.n_sub` = 1 and 2 (needs SciPy,
   in the `test` extra).
+- `nntune`: `avss tune configs/tune_nnfbl_2dof.toml`, closed-loop training of the NN-FBL in the
+  settling loop: weights and gains, gains alone on the identified network, and the NN-Lie law
+  with both networks (`Lf^4 h` too).
 - `tunerandom`: `python -m experiments.tune_vs_random`: `avss tune configs/tune_fbl_2dof.toml`
   against random search with the same budget and validation in the tuner's neighbourhood.
 - `sweep`: `avss sweep configs/sweep_speed_height.toml` (V x a, 8 x 8): per controller, the
@@ -79,6 +82,7 @@ SECTIONS = (
     "paper",
     "nnfbl",
     "nncontrol",
+    "nntune",
     "tail",
     "accuracy",
     "sweep",
@@ -98,7 +102,13 @@ CONFIGS = os.path.join(ROOT, "configs")
 BENCH_RESULTS = os.path.join(ROOT, "benchmarks", "results.json")
 BENCH_SWEEP = os.path.join(ROOT, "benchmarks", "sweep_full.json")
 # Figures published with a section's block by `--update-readme`: (from --out, to the repository)
-FIGURES = {"paper": (("run_paper/figures/travel_fbl_2dof.png", "docs/img/travel_fbl_2dof.png"),)}
+FIGURES = {
+    "paper": (("run_paper/figures/travel_fbl_2dof.png", "docs/img/travel_fbl_2dof.png"),),
+    "nntune": (
+        ("tune_nn/figures/loss.png", "docs/img/nntune_loss.png"),
+        ("tune_nn/figures/travel_before_after.png", "docs/img/nntune_travel.png"),
+    ),
+}
 # How a fresh run is compared with each published block (`experiments/published.py`); a section
 # not named here is exact. Chaotic: the travel-only FBLs (`fbl_fast`, `fbl_tuned`, the `fbl` of the
 # sweep), NN predictive control and the continuous NN-FBL, which a 1e-14 change of the plant moves
@@ -108,7 +118,11 @@ FIGURES = {"paper": (("run_paper/figures/travel_fbl_2dof.png", "docs/img/travel_
 _CHAOTIC_CONTROLLERS = ("fbl_fast", "fbl_tuned", "npc", "nnfbl_lie")
 POLICIES: dict[str, published.Policy] = {
     "paper": published.Policy(chaotic=(*_CHAOTIC_CONTROLLERS, "re:^Nominal runs")),
-    "nncontrol": published.Policy(chaotic=(r"re:^\| `(npc|nnfbl_lie|fbl_tuned)`", r"re:^`npc`'s J")),
+    # the 1e-14 column is rounding (contracting) or chaos; the cost is this machine's timing
+    "nncontrol": published.Policy(
+        chaotic=(r"re:^\| `(npc|nnfbl_lie|fbl_tuned)`", r"re:^`npc`'s J"),
+        free=("1e-14 of ms moves y by [m]", "ms per trajectory"),
+    ),
     "tail": published.Policy(chaotic=("fbl_tuned", "fbl_fast", "re:^Chaos")),
     "sweep": published.Policy(chaotic=("fbl", "npc")),
     "tune": published.Policy(
@@ -674,29 +688,57 @@ def section_nnfbl(out: str, results: dict) -> str:
 
 
 def section_nncontrol(out: str, results: dict) -> str:
-    """The NN controllers of the paper run (its 8-member ensemble), a 32-member
-    ensemble of `npc` (seed 0), the Lie networks' held-out fit (`models/lie/model.json`) and where
-    `nnfbl_lie` fails."""
+    """The NN controllers of the paper run (its 8-member ensemble) beside the exact ones, with
+    the settling metric, what a 1e-14 change of `plant.ms` does to the travel and the cost of one
+    trajectory (median of 3 compiled runs); a 32-member ensemble of `npc` (seed 0), the Lie
+    networks' held-out fit (`models/lie/model.json`) and where `nnfbl_lie` fails."""
+    import time
+
+    import jax
     import jax.numpy as jnp
 
     from avss_jax.config import build
+    from avss_jax.model.plant import travel
     from avss_jax.sim.ensemble import evaluate_members, perturb, spread
+    from avss_jax.sim.experiment import evaluate_jit
 
     m = _paper_metrics(out, results)
-    scen = build(cli.read_config(os.path.join(CONFIGS, "paper.toml"), ["ensemble.n=0"]))
+    paper = os.path.join(CONFIGS, "paper.toml")
+    scen = build(cli.read_config(paper, ["ensemble.n=0"]))
     plants, x0 = perturb(scen.plant, 32, 1e-9, seed=0)
     mem = evaluate_members(
         plants, jnp.asarray(x0), scen.road, scen.controllers["npc"], scen.reference, scen.sim, scen.metrics
     )
     e32 = spread(mem, bool(m["npc"]["meets_requirements"]))
+    ms = float(cli.read_config(paper, ["ensemble.n=0"])["plant"]["ms"])
+    moved = build(cli.read_config(paper, ["ensemble.n=0", f"plant.ms={ms * (1 + 1e-14)!r}"]))
+
+    def measure(name):
+        """(max |dy| under the 1e-14 change, seconds per trajectory)."""
+        ys, times = [], []
+        for sc in (scen, moved):
+            args = (sc.plant, sc.road, sc.controllers[name], sc.reference, sc.sim, sc.metrics)
+            sol, _ = evaluate_jit(*args)
+            ys.append(np.asarray(travel(sol.x)))
+        for _ in range(3):
+            t0 = time.perf_counter()
+            jax.block_until_ready(evaluate_jit(*args))
+            times.append(time.perf_counter() - t0)
+        return float(np.max(np.abs(ys[1] - ys[0]))), float(np.median(times))
 
     def row(name, label, extra=""):
         r = m[name]
         e = r["ensemble"]
+        dy, cost = measure(name)
+        chaos[name] = dy
         J = f"{r['J']:.4g}" + (" (partial)" if r.get("J_partial") else "")
         rise = "n/a" if r["rise_time_s"] is None else f"{_g(r['rise_time_s'])} s"
         ov = "n/a" if r["overshoot_pct"] is None else f"{r['overshoot_pct']:.3g} %"
-        return f"| {label} | {J} | {rise} | {ov} | {r['status']} | {e['n_meet']}/{e['n']}{extra} |"
+        settle = "n/a" if r.get("settle_dev") is None else f"{1e3 * r['settle_dev']:.3g}"
+        return (
+            f"| {label} | {J} | {rise} | {ov} | {settle} | {r['status']} | {e['n_meet']}/{e['n']}{extra} "
+            f"| {dy:.2g} | {1e3 * cost:.3g} |"
+        )
 
     fit = {}
     with open(os.path.join(ROOT, "models", "lie", "model.json")) as f:
@@ -704,25 +746,106 @@ def section_nncontrol(out: str, results: dict) -> str:
     lie = m["nnfbl_lie"]
     Ts = _paper_Ts()
     o32 = e32["overshoot_pct"]["max"]
+    chaos: dict = {}
     lines = [
-        "| | J | rise | overshoot | status | ensemble: members meeting |",
-        "|---|---|---|---|---|---|",
+        "| | J | rise | overshoot | settling [mm] | status | ensemble: members meeting "
+        "| 1e-14 of ms moves y by [m] | ms per trajectory |",
+        "|---|---|---|---|---|---|---|---|---|",
+        row(
+            "nnfbl_2dof",
+            "`nnfbl_2dof` (NN-FBL, settling loop; `G~` of `models/lie_2dof`, trained in the loop)",
+        ),
         row(
             "npc",
             "`npc` (NN predictive control, `models/rich`, 20 ms)",
             f" ({e32['n_meet']}/{e32['n']} at seed 0; overshoot at most {_g(o32, 2)} %)",
         ),
         row("nnfbl_lie", "`nnfbl_lie` (NN-FBL of the continuous plant, `models/lie`)"),
-        row("pid", "`pid` (Table 2), for reference"),
+        row("fbl_2dof", "`fbl_2dof` (exact FBL, settling loop), for reference"),
         row("fbl_tuned", "`fbl_tuned` (exact FBL, tuned poles), for reference"),
+        row("pid", "`pid` (Table 2), for reference"),
         "",
-        f"`npc`'s J is {m['npc']['J'] / m['pid']['J']:.2f} of the Table 2 PID's. Lie networks on held-out "
+        f"`npc`'s J is {m['npc']['J'] / m['pid']['J']:.2f} of the Table 2 PID's, `nnfbl_2dof`'s "
+        f"{m['nnfbl_2dof']['J'] / m['pid']['J']:.2f}. Settling: max abs(y - r) from 1 s after the bump "
+        "to the next step (<= 1 mm asked). Lie networks on held-out "
         f"states (`models/lie/model.json`): `Lg Lf^3 h` 1 - NRMSE = {100 * fit['g_fit']:.0f} %, median "
         f"relative error {100 * fit['g_median_rel']:.2g} %; `Lf^4 h` 1 - NRMSE = {100 * fit['f_fit']:.0f} %. "
         f"`nnfbl_lie` is saturated in {lie['n_saturated']:.0f} of the {lie['k_fail']} samples before its "
         f"failure ({lie['status']} at {lie['k_fail'] * Ts:.2f} s).",
     ]
-    results["nncontrol"] = {"npc_ensemble32": e32}
+    results["nncontrol"] = {"npc_ensemble32": e32, "chaos_dy_m": chaos}
+    return "\n".join(lines)
+
+
+# (label, train, extra --set) of the `nntune` runs: the committed result, its gains alone, the
+# NN-Lie law with both networks (10 iterations: its loop never leaves the travel limit)
+NNTUNE_RUNS = (
+    ("tune_nn", "weights of G~ and gains", ()),
+    ("tune_nn_gains", "gains only (identified G~)", ("tune.train=[]",)),
+    (
+        "tune_nn_fg",
+        "F~, G~ and gains (NN-Lie law)",
+        ('controllers.nnfbl_2dof.networks=["f","g"]', 'tune.train=["f","g"]', "tune.iterations=10"),
+    ),
+)
+
+
+def section_nntune(out: str, results: dict) -> str:
+    """`avss tune configs/tune_nnfbl_2dof.toml` (`NNTUNE_RUNS`): each run's loss from the first
+    iteration to the mean of its last 5, its selection on the exact plant, and the networks'
+    fit to the design model's Lie derivatives on the starting loop's states, before and after."""
+    import csv
+
+    rows, res = [], {}
+    for d, label, sets in NNTUNE_RUNS:
+        path = os.path.join(out, d)
+        argv = ["tune", os.path.join(CONFIGS, "tune_nnfbl_2dof.toml"), "--out", path, "--quiet"]
+        for a in sets:
+            argv += ["--set", a]
+        _main(argv)
+        with open(os.path.join(path, "metrics.json")) as f:
+            m = json.load(f)
+        with open(os.path.join(path, "history.csv"), newline="") as f:
+            hist = list(csv.DictReader(f))
+        loss = [float(h["loss"]) for h in hist]
+        last5 = float(np.mean(loss[-5:]))
+        feasible = [int(h["iteration"]) for h in hist if h.get("val_feasible") == "True"]
+        v, sel = m["after"]["validation"], m["selection"]
+        fit = m["after"].get("networks", {}).get("fit_on_identified_loop")
+        res[d] = {
+            "loss_first": loss[0],
+            "loss_last5": last5,
+            "feasible_iterations": feasible,
+            "validation": v,
+            "selection": sel,
+            "fit": fit,
+        }
+        chosen = (
+            f"iteration {sel['iteration']} of {sel['iterations_run']} ({len(feasible)} feasible)"
+            if feasible
+            else f"none of {sel['iterations_run'] + 1} feasible"
+        )
+        nums = (v["J_mean"], v["rise_max"], v["overshoot_max"], 1e3 * v["settle_max"])
+        val = " | ".join(_g(x) for x in nums) if feasible else "| | |"
+        trained = m["after"].get("networks", {}).get("trained", [])
+        fits = " | ".join(
+            f"{100 * fit['before'][f'{k}_fit']:.1f} → {100 * fit['after'][f'{k}_fit']:.1f} %"
+            if k in trained
+            else ""
+            for k in ("g", "f")
+        )
+        rows.append(
+            f"| {label} | {_g(loss[0], 4)} → {_g(last5, 4)} ({last5 / loss[0]:.2f}x) | {chosen} | {val} "
+            f"| {v['n_meet']}/{v['n']} | {fits} |"
+        )
+    results["nntune"] = res
+    lines = [
+        "| trained | loss: first → mean of last 5 | selected (validated: targets and settling) "
+        "| J (mean) | rise [s] | overshoot [%] | settling [mm] | validation runs meeting rise & overshoot "
+        "| G~ fit (1 - NRMSE) | F~ fit |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
     return "\n".join(lines)
 
 
@@ -1084,6 +1207,7 @@ RUNNERS = {
     "comfort": section_comfort,
     "nnfbl": section_nnfbl,
     "nncontrol": section_nncontrol,
+    "nntune": section_nntune,
     "roadclass": section_roadclass,
     "skytune": section_skytune,
     "tunerandom": section_tunerandom,

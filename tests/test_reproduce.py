@@ -192,6 +192,31 @@ def test_two_dof_tuner_descends_to_a_feasible_selection(reproduced):
 
 
 @pytest.mark.slow
+def test_nn_controller_meets_settles_and_contracts(reproduced):
+    """`nnfbl_2dof` (NN-FBL with the network `G~` trained in the loop): "met" in the paper run's
+    ensemble with J below every PID member's, within 1 mm of r from 2.5 s to the 3.5 s step in
+    every member, and a 1e-14 change of `plant.ms` moves its travel by at most 1e-9 m."""
+    _, _, results = reproduced
+    m = results["paper"]
+    e = m["nnfbl_2dof"]["ensemble"]
+    assert e["verdict"] == "met" and e["J"]["max"] < m["pid"]["ensemble"]["J"]["min"]
+    assert m["nnfbl_2dof"]["settle_dev"] <= 1e-3 and e["settle_dev"]["max"] <= 1e-3
+    assert results["nncontrol"]["chaos_dy_m"]["nnfbl_2dof"] <= 1e-9
+
+
+@pytest.mark.slow
+def test_network_training_descends_to_a_settling_selection(reproduced):
+    """`avss tune configs/tune_nnfbl_2dof.toml`: the loss's last-5 mean is at most 0.7x its first,
+    and the selection meets the targets and settles within 1 mm on every validation run."""
+    _, _, results = reproduced
+    r = results["nntune"]["tune_nn"]
+    assert r["loss_last5"] <= 0.7 * r["loss_first"]
+    assert r["feasible_iterations"] and r["selection"]["iteration"] in r["feasible_iterations"]
+    v = r["validation"]
+    assert v["feasible"] and v["n_meet"] == v["n"] == 34 and v["settle_max"] <= 1e-3
+
+
+@pytest.mark.slow
 def test_accuracy_block_bounds_the_documented_error(reproduced):
     _, _, results = reproduced
     acc = results["accuracy"]

@@ -17,7 +17,7 @@ from avss_jax.model.schema import ConfigError, keys_of
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the NN controllers need a model file to build at all; the key under test replaces it
-MODEL_FILES = {"nnfbl": "table3", "npc": "rich", "nnfbl_continuous": "lie"}
+MODEL_FILES = {"nnfbl": "table3", "npc": "rich", "nnfbl_continuous": "lie", "nnfbl_2dof": "lie"}
 
 # -- values of every TOML type ------------------------------------------------------------------
 

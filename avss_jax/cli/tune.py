@@ -35,12 +35,16 @@ import os
 import sys
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..config import ConfigError
+from ..controllers.fbl import lie_derivatives
 from ..model.poles import PoleParam
 from ..model.schema import construct, esc, keys_of, read
+from ..nn.model_io_lie import model_paths, save_lie
+from ..nn.nn_lie import fit_report
 from ..studies.tune import make_optimizer, tune
 from ..studies.tune_objective import Problem
 from ..studies.tune_scenarios import jitter, make_scenarios
@@ -66,7 +70,7 @@ def resolve_tune(cfg: dict) -> dict:
         values = read(cls, given, "tune")
         construct(cls, "tune", **copy.deepcopy(values))  # its __check_init__ validates
         t.update(values)
-    fbls = [c for c in cfg["controllers"] if c["kind"] in ("fbl", "fbl_sky", "fbl_2dof")]
+    fbls = [c for c in cfg["controllers"] if c["kind"] in ("fbl", "fbl_sky", "fbl_2dof", "nnfbl_2dof")]
     if "controller" not in t:
         if len(fbls) != 1:
             raise ConfigError("tune.controller: name the fbl controller to tune")
@@ -74,7 +78,21 @@ def resolve_tune(cfg: dict) -> dict:
     if t["controller"] not in [c["name"] for c in fbls]:
         raise ConfigError(f"tune.controller: no fbl controller named {t['controller']!r}")
     kind = next(c for c in fbls if c["name"] == t["controller"])
-    if t["sky"] and kind["kind"] not in ("fbl_sky", "fbl_2dof"):
+    if t["train"] and kind["kind"] != "nnfbl_2dof":
+        raise ConfigError(
+            f"tune.train: trains the Lie networks of an nnfbl_2dof controller; "
+            f"{t['controller']!r} is {kind['kind']}"
+        )
+    if t["train"] and t["gradient"] != "reverse":
+        raise ConfigError(
+            "tune.gradient: training network weights needs 'reverse' (one tangent per weight forward)"
+        )
+    missing = sorted(set(t["train"]) - set(kind.get("networks", ())))
+    if missing:
+        raise ConfigError(
+            f"tune.train: {missing} not in controllers.{t['controller']}.networks (the model's own terms)"
+        )
+    if t["sky"] and kind["kind"] not in ("fbl_sky", "fbl_2dof", "nnfbl_2dof"):
         raise ConfigError(f"tune.sky: tunes a fbl_sky controller's sky gain; {t['controller']!r} is fbl")
     if t["sky"] and not kind["sky"] > 0:
         raise ConfigError(
@@ -133,7 +151,7 @@ def prepare(cfg: dict, scen) -> dict:
     jp, jr = jitter(plants, roads, members, t["jitter_t_start"], t["jitter_V"], t["seed"])
     problem = Problem(
         param, ctrl, jp, jr, scen.reference, scen.sim, scen.metrics, t["prefilter"], members, t["sky"]
-    )
+    ).with_train(t["train"], t["net_step"])
     try:
         theta0 = problem.theta0()
     except ValueError as e:
@@ -147,7 +165,7 @@ def prepare(cfg: dict, scen) -> dict:
     opt = make_optimizer(t["optimizer"], t["learning_rate"], t["clip"], t["schedule"], t["iterations"])
     base = Problem(
         param, ctrl, plants, roads, scen.reference, scen.sim, scen.metrics, t["prefilter"], tune_sky=t["sky"]
-    )
+    ).with_train(t["train"], t["net_step"])
     return dict(
         t=t,
         param=param,
@@ -195,12 +213,17 @@ def run(args) -> int:
         re, im = param.poles(jnp.asarray(row["theta"][: param.n_params]))
         poles = ", ".join(f"{r:.3g}{'' if abs(i) < 1e-9 else f'{i:+.3g}j'}" for r, i in zip(re, im))
         pf = f"  prefilter {math.exp(row['theta'][param.n_params]):.3g}" if t["prefilter"] else ""
-        pf += f"  sky {math.exp(row['theta'][-1]):.4g} s" if t["sky"] else ""
+        pf += f"  sky {math.exp(row['theta'][problem.n_scalars - 1]):.4g} s" if t["sky"] else ""
+        if t["train"]:
+            d = np.asarray(row["theta"][problem.n_scalars :])
+            pf += f"  |dw| {problem.net_step * np.linalg.norm(d):.3g}"
         val = ""
         if "val_feasible" in row:
             val = (
                 f"  exact: J {row['val_J_mean']:.4g} rise {row['val_rise_max']:.3g} s "
-                f"over {row['val_overshoot_max']:.3g} % {'ok' if row['val_feasible'] else '--'}"
+                f"over {row['val_overshoot_max']:.3g} %"
+                + (f" settle {1e3 * row['val_settle_max']:.3g} mm" if "val_settle_max" in row else "")
+                + f" {'ok' if row['val_feasible'] else '--'}"
             )
         print(
             f"[avss tune] it {row['iteration']:4d}  loss {row['loss']:.5g}{val}  "
@@ -235,6 +258,18 @@ def run(args) -> int:
         return out
 
     before, after = check(res.theta0), check(res.theta)
+    if t["train"]:
+        nets = {
+            k: base.controller_at(jnp.asarray(th)).nets
+            for k, th in (("before", res.theta0), ("after", res.theta))
+        }
+        states = np.asarray(trajectory(base, res.theta0).x)
+        fits = {k: network_fit(n, base.controller.model, states) for k, n in nets.items()}
+        after["networks"] = {
+            "trained": list(t["train"]),
+            "fit_on_identified_loop": fits,
+            "model_file": "networks",
+        }
     tuned = copy.deepcopy(cfg)
     for c in tuned["controllers"]:
         if c["name"] == name:
@@ -242,6 +277,8 @@ def run(args) -> int:
             c["prefilter_pole"] = after["prefilter_pole"]
             if "sky" in after:
                 c["sky"] = after["sky"]
+            if t["train"]:
+                c["model_file"] = "networks"  # beside tuned.toml (relative paths: the config's folder)
             if c.get("u_max") is None:
                 c.pop("u_max", None)
     for sec in ("model", "metrics"):  # resolve() fills None defaults: leave them implicit
@@ -261,9 +298,15 @@ def run(args) -> int:
 
     with AtomicDir(args.out) as tmp:
         write_toml(os.path.join(tmp, "tuned.toml"), tuned)
-        _write_history(os.path.join(tmp, "history.csv"), res.history, param, sky=t["sky"])
+        _write_history(os.path.join(tmp, "history.csv"), res.history, param, problem.n_scalars, sky=t["sky"])
         with open(os.path.join(tmp, "metrics.json"), "w") as f:
             json.dump({"before": before, "after": after, "selection": selection}, f, indent=2)
+        if t["train"]:
+            src = next(c for c in cfg["controllers"] if c["name"] == name)["model_file"]
+            with open(model_paths(src)[1]) as f:  # the identified networks' sidecar, read at the build
+                src_sha = json.load(f)["model_sha256"]
+            info = {"tuned_by": "avss tune", "train": list(t["train"]), "tuned_from_model_sha256": src_sha}
+            save_lie(os.path.join(tmp, "networks"), nets["after"], config=info)
         fig_dir = os.path.join(tmp, "figures")
         os.makedirs(fig_dir)
         loss_figure(res.history, os.path.join(fig_dir, "loss.png"), res.best_iteration)
@@ -305,6 +348,14 @@ def run(args) -> int:
     return 0
 
 
+def network_fit(nets, model, states) -> dict:
+    """`nn_lie.fit_report` of the Lie networks against the design model's exact `Lf^4 h` and
+    `Lg Lf^3 h` (`fbl.lie_derivatives`) on `states` (n, 6)."""
+    X = jnp.asarray(states)
+    L, G = jax.vmap(lambda x: lie_derivatives(x, model))(X)
+    return {k: float(v) for k, v in fit_report(nets, X, L[:, 4], G).items()}
+
+
 def _fmt(v):
     return "n/a" if v is None else f"{v:.4g}"
 
@@ -317,15 +368,17 @@ def _poles_text(poles) -> str:
     )
 
 
-def _write_history(path, history, param, sky=False):
+def _write_history(path, history, param, n_scalars, sky=False):
+    """`history.csv`: a row per iteration with the poles, prefilter pole and sky gain (trained
+    network weights are not written here: the selected ones are in `networks/`)."""
     keys = [k for k in history[0] if k != "theta"]
     n = param.n_poles
-    n_extra = len(history[0]["theta"]) - param.n_params
+    n_extra = n_scalars - param.n_params
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         extra = (["prefilter_pole"] if n_extra > int(sky) else []) + (["sky"] if sky else [])
         w.writerow(keys + [f"pole{i}_re" for i in range(n)] + [f"pole{i}_im" for i in range(n)] + extra)
         for row in history:
             re, im = param.poles(jnp.asarray(row["theta"][: param.n_params]))
-            pf = [math.exp(v) for v in row["theta"][param.n_params :]] if n_extra else []
+            pf = [math.exp(v) for v in row["theta"][param.n_params : n_scalars]] if n_extra else []
             w.writerow([row[k] for k in keys] + [float(v) for v in re] + [float(v) for v in im] + pf)

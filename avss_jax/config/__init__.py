@@ -35,6 +35,7 @@ from ..controllers._base import AbstractControllerConfig, BuildContext
 from ..controllers.fbl import FBLConfig
 from ..controllers.fbl_sky import SkyFBLConfig, TwoDOFFBLConfig
 from ..controllers.nnfbl import NNFBLConfig
+from ..controllers.nnfbl_2dof import NNTwoDOFConfig
 from ..controllers.nnfbl_continuous import NNFBLContinuousConfig
 from ..controllers.npc import NPCConfig
 from ..controllers.pid import PID
@@ -69,6 +70,7 @@ CONTROLLERS = {
     "nnfbl": NNFBLConfig,
     "npc": NPCConfig,
     "nnfbl_continuous": NNFBLContinuousConfig,
+    "nnfbl_2dof": NNTwoDOFConfig,  # fbl_2dof with Lie networks for Lf^4 h and/or Lg Lf^3 h
 }
 # Sections that other commands own; `avss run` validates them only as tables.
 FOREIGN_SECTIONS = ("sweep", "tune", "identify")

@@ -143,6 +143,8 @@ def tune(
             row.update(
                 {f"val_{k}": v[k] for k in ("feasible", "J_mean", "rise_max", "overshoot_max", "n_meet")}
             )
+            if "settle_max" in v:
+                row["val_settle_max"] = v["settle_max"]
             key = _score(v, rise_t, over_t)
         else:
             key = (0, row["loss"]) if np.isfinite(row["loss"]) else (2, np.inf)

@@ -47,15 +47,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 from jaxtyping import Array, Float
 
 from ..controllers.fbl import FBL
 from ..controllers.fbl_sky import SkyFBL
+from ..controllers.nnfbl_2dof import NNTwoDOF
 from ..model.comfort import weighted_rms
 from ..model.params import PlantParams
 from ..model.plant import outputs
@@ -80,6 +83,10 @@ class Problem(eqx.Module):
     - `tune_sky`: `theta` has one more entry (the last), the log of a `SkyFBL`'s `sky` gain (s);
     - `n_members`: the scenarios are `n_members` consecutive jittered copies of each tuning
       scenario (`jitter`); the objective averages over each scenario's members first.
+    - `train`: the Lie networks of an `NNTwoDOF` whose weights `theta` also holds (a subset of
+      `"f"`, `"g"`; `with_train` sets it up): the tail of `theta` is `delta`, the weights being
+      `w0 + net_step * delta` (`delta` = 0 at the start), so that the optimiser's step on them
+      is `net_step` times its step on the log-poles.
     """
 
     param: PoleParam
@@ -92,14 +99,35 @@ class Problem(eqx.Module):
     tune_prefilter: bool = eqx.field(static=True, default=False)
     n_members: int = eqx.field(static=True, default=1)
     tune_sky: bool = eqx.field(static=True, default=False)
+    train: tuple[str, ...] = eqx.field(static=True, default=())
+    w0: Float[Array, " n"] | None = None
+    net_step: float = 1e-2
+    unravel: Callable | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.tune_sky and not isinstance(self.controller, SkyFBL):
             raise ValueError("tune_sky needs a SkyFBL controller (kind fbl_sky)")
+        if self.train and (not isinstance(self.controller, NNTwoDOF) or self.unravel is None):
+            raise ValueError("train needs an NNTwoDOF controller, set up by `with_train`")
+
+    def with_train(self, train, net_step: float = 1e-2) -> Problem:
+        """The same problem with the weights of the networks `train` (`"f"`, `"g"`) in `theta`."""
+        train = tuple(sorted(train))
+        if not train:
+            return self
+        if not isinstance(self.controller, NNTwoDOF):
+            raise ValueError("train needs an NNTwoDOF controller (kind nnfbl_2dof)")
+        w0, unravel = ravel_pytree(_trained(self.controller.nets, train))
+        return dataclasses.replace(self, train=train, w0=w0, net_step=net_step, unravel=unravel)
+
+    @property
+    def n_scalars(self) -> int:
+        """The entries of `theta` before the network weights: poles, prefilter pole, sky gain."""
+        return self.param.n_params + int(self.tune_prefilter) + int(self.tune_sky)
 
     @property
     def n_params(self) -> int:
-        return self.param.n_params + int(self.tune_prefilter) + int(self.tune_sky)
+        return self.n_scalars + (0 if self.w0 is None else int(self.w0.shape[0]))
 
     def theta0(self, poles=None) -> np.ndarray:
         """`theta` of `poles` (default: the controller's own), the controller's prefilter pole
@@ -112,21 +140,45 @@ class Problem(eqx.Module):
             th.append(math.log(float(self.controller.prefilter.pole)))
         if self.tune_sky:
             th.append(math.log(float(self.controller.sky)))
+        if self.w0 is not None:
+            th.extend([0.0] * int(self.w0.shape[0]))
         return np.asarray(th)
 
     def controller_at(self, theta) -> FBL | SkyFBL:
         """The controller with the poles (and prefilter pole, sky gain) of `theta`."""
-        ctrl = with_poles(self.controller, self.param, theta[: self.param.n_params])
+        i = self.param.n_params
+        ctrl = with_poles(self.controller, self.param, theta[:i])
         if self.tune_prefilter:
-            i = -2 if self.tune_sky else -1
             ctrl = eqx.tree_at(lambda c: c.prefilter, ctrl, Prefilter(jnp.exp(theta[i])))
+            i += 1
         if self.tune_sky:
-            ctrl = eqx.tree_at(lambda c: c.sky, ctrl, jnp.exp(theta[-1]))
+            ctrl = eqx.tree_at(lambda c: c.sky, ctrl, jnp.exp(theta[i]))
+            i += 1
+        if self.w0 is not None:
+            new = self.unravel(self.w0 + self.net_step * theta[i:])
+            nets = eqx.combine(new, eqx.filter(ctrl.nets, _trained_mask(ctrl.nets, self.train), inverse=True))
+            ctrl = eqx.tree_at(lambda c: c.nets, ctrl, nets)
         return ctrl
 
     @property
     def n_scenarios(self) -> int:
         return int(jnp.shape(self.plants.ms)[0])
+
+
+def _trained_mask(nets, train):
+    """The filter spec of the inexact arrays of the networks `train` of a `LieNetworks`."""
+    spec = jax.tree_util.tree_map(lambda _: False, nets)
+    for name in train:
+        net = getattr(nets, name)
+        spec = eqx.tree_at(
+            lambda n: getattr(n, name), spec, jax.tree_util.tree_map(eqx.is_inexact_array, net)
+        )
+    return spec
+
+
+def _trained(nets, train):
+    """The trained part of `nets`: its other leaves `None` (`eqx.filter`)."""
+    return eqx.filter(nets, _trained_mask(nets, train))
 
 
 def with_poles(controller: FBL | SkyFBL, param: PoleParam, theta) -> FBL | SkyFBL:

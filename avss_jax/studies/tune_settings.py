@@ -161,7 +161,10 @@ class TuneConfig(eqx.Module):
     - `prefilter`, `sky`: tune the prefilter pole / the `fbl_sky` gain too;
     - `members`, `jitter_t_start`, `jitter_V`, `seed`: the objective's jittered ensemble (`jitter`);
     - `validate_members`: the exact-plant validation ensemble (`Validation`, seed `seed + 1`);
-    - `scenarios`, `holdout`: the tuning and held-out grids.
+    - `scenarios`, `holdout`: the tuning and held-out grids;
+    - `train`, `net_step`: an `nnfbl_2dof` controller's Lie networks whose weights are tuned too
+      (`"f"`, `"g"`; empty: none), and the scale of their step relative to the poles'
+      (`tune_objective.Problem`). Training weights needs `gradient = "reverse"`.
     """
 
     controller: str | None = None
@@ -182,8 +185,14 @@ class TuneConfig(eqx.Module):
     seed: int = 0
     scenarios: ScenarioGrid = ScenarioGrid()
     holdout: ScenarioGrid = ScenarioGrid()
+    train: tuple[str, ...] = ()
+    net_step: float = 1e-2
 
     def __check_init__(self):
+        if any(n not in ("f", "g") for n in self.train) or len(set(self.train)) != len(self.train):
+            raise ParameterError("train", f"must be a subset of ['f', 'g'], got {list(self.train)}")
+        if not self.net_step > 0:
+            raise ParameterError("net_step", f"must be > 0, got {self.net_step}")
         if not self.factors or any(f not in FACTORS for f in self.factors):
             raise ParameterError("factors", f"each must be one of {', '.join(FACTORS)}")
         if sum(1 if f == "real" else 2 for f in self.factors) != 4:
