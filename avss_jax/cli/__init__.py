@@ -36,7 +36,7 @@ from .. import _signals
 # `UserError`/`ConfigError` for the user's mistakes). Imported by `make_parser`, not here:
 # `python -m avss_jax.cli` imports this package before `_entry.main` installs the signal
 # handlers, so it imports the standard library only (JAX, NumPy and the configs come later).
-COMMAND_NAMES = ("run", "identify", "sweep", "tune")
+COMMAND_NAMES = ("run", "identify", "sweep", "tune", "bound")
 
 # `cli.X` for the helpers of `cli.common`, loaded on first use (see `COMMAND_NAMES`).
 _COMMON = ("UserError", "_version", "metrics_to_json", "read_config")
@@ -77,7 +77,7 @@ def make_parser() -> argparse.ArgumentParser:
 
 # Commands whose `--out` `main` checks before any work; `sweep` checks its own (it resumes
 # into an existing folder).
-CHECK_OUT = ("run", "identify", "tune")
+CHECK_OUT = ("run", "identify", "tune", "bound")
 
 
 def _raise_terminated(signum, frame):

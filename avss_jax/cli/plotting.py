@@ -179,3 +179,39 @@ def loss_figure(history, path, selected=None):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def bound_loss_figure(history, path, selected, key):
+    """`avss bound`'s descent: the smooth loss and the exact-plant objective per iteration."""
+    it = [r["iteration"] for r in history]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.semilogy(it, [r["loss"] for r in history], label="loss (smoothed plant, penalties)")
+    ex = [r["exact"] if np.isfinite(r["exact"]) else np.nan for r in history]
+    ax.semilogy(it, ex, label=f"{'a_w [m/s^2]' if key != 'J' else 'J'} (exact plant)")
+    ax.axvline(selected, color="k", ls=":", lw=1, label=f"selected (iteration {selected})")
+    ax.set(xlabel="L-BFGS iteration", ylabel="value", title="Optimal-control bound: descent")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def bound_figure(t, acc: dict, us: dict, u_max, path):
+    """Body acceleration of the bound and the controllers it is compared with, and their inputs."""
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    for name, a in acc.items():
+        a1.plot(t, a, lw=0.8 if name != "bound" else 1.2, label=name)
+    a1.set(ylabel="body acceleration [m/s^2]", title="Optimal-control bound against the controllers")
+    a1.legend(fontsize=8)
+    a1.grid(alpha=0.3)
+    for name, u in us.items():
+        a2.plot(t, 1e3 * np.asarray(u), lw=0.8, label=name)
+    a2.axhline(1e3 * u_max, color="k", ls=":", lw=0.8)
+    a2.axhline(-1e3 * u_max, color="k", ls=":", lw=0.8)
+    a2.set(xlabel="t [s]", ylabel="u [mm]")
+    a2.legend(fontsize=8)
+    a2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
