@@ -35,6 +35,9 @@ Sections:
   with both networks (`Lf^4 h` too).
 - `tunerandom`: `python -m experiments.tune_vs_random`: `avss tune configs/tune_fbl_2dof.toml`
   against random search with the same budget and validation in the tuner's neighbourhood.
+- `bound`: `avss bound`, the optimal-control bound: the lowest J of eq (17) that any input of this
+  actuator reaches on the paper scenario, and the lowest a_w on ISO 8608 classes A-C at 10, 20
+  and 30 m/s (`configs/bound_comfort.toml`), against the passive car and the controllers.
 - `sweep`: `avss sweep configs/sweep_speed_height.toml` (V x a, 8 x 8): per controller, the
   scenarios that meet the requirements and those that beat the Table 2 PID on J.
 - `comfort`: `python -m experiments.comfort`: comfort and road holding of every controller as
@@ -90,6 +93,7 @@ SECTIONS = (
     "roadclass",
     "skytune",
     "tunerandom",
+    "bound",
     "bode",
     "perf",
     "headline",
@@ -104,6 +108,10 @@ BENCH_SWEEP = os.path.join(ROOT, "benchmarks", "sweep_full.json")
 # Figures published with a section's block by `--update-readme`: (from --out, to the repository)
 FIGURES = {
     "paper": (("run_paper/figures/travel_fbl_2dof.png", "docs/img/travel_fbl_2dof.png"),),
+    "bound": (
+        ("bound/roadclass.png", "docs/img/bound_roadclass.png"),
+        ("bound/C20/figures/loss.png", "docs/img/bound_loss.png"),
+    ),
     "nntune": (
         ("tune_nn/figures/loss.png", "docs/img/nntune_loss.png"),
         ("tune_nn/figures/travel_before_after.png", "docs/img/nntune_travel.png"),
@@ -134,6 +142,10 @@ POLICIES: dict[str, published.Policy] = {
     # overshoot limit, so which iterate is selected, and which seeds find a feasible one, is a draw
     "tunerandom": published.Policy(chaotic=("re:.",), free=("result: validated mean J",)),
     "roadclass": published.Policy(chaotic=("fbl", "fbl_sky")),
+    # a descent of 150 L-BFGS steps through a non-convex problem: its path, and so its digits,
+    # follow the rounding; the claims (below every controller, the plateau) are asserted on
+    # results.json by tests/test_reproduce.py
+    "bound": published.Policy(chaotic=("re:.",)),
     "comfort": published.Policy(chaotic=(r"re:^\| [^|]+ \| (fbl_fast|fbl_tuned) \|", "re:^Active entries")),
 }
 
@@ -1004,6 +1016,120 @@ def section_skytune(out: str, results: dict) -> str:
     return "\n".join(lines)
 
 
+BOUND_ROADS = ("A", "B", "C")
+BOUND_SPEEDS = (10.0, 20.0, 30.0)
+BOUND_ITERATIONS = 150
+
+
+def section_bound(out: str, results: dict) -> str:
+    """`avss bound`: J on the paper scenario from the best controller's input, and a_w on
+    `configs/bound_comfort.toml` over `BOUND_ROADS x BOUND_SPEEDS` from the zero input (which
+    ends lower there than the controllers' inputs: the problem is not convex), with the figure
+    of a_w / passive against the road class."""
+    d = os.path.join(out, "bound")
+    it = str(BOUND_ITERATIONS)
+    j_dir = os.path.join(d, "paper_J")
+    # every Table 4 controller lifts the wheel at the bump (the linear tyre pulls it back): J's
+    # bound is not held to tyre contact either
+    j_args = [
+        "--objective",
+        "J",
+        "--start",
+        "best",
+        "--no-contact",
+        "--iterations",
+        it,
+        "--set",
+        "ensemble.n=0",
+    ]
+    _main(["bound", os.path.join(CONFIGS, "paper.toml"), *j_args, "--out", j_dir, "--quiet"])
+    with open(os.path.join(j_dir, "bound.json")) as f:
+        bj = json.load(f)
+    rows, res = [], {"paper_J": bj, "comfort": {}}
+    for cls in BOUND_ROADS:
+        for V in BOUND_SPEEDS:
+            sub = os.path.join(d, f"{cls}{V:g}")
+            road = ["--set", f'road.road_class="{cls}"', "--set", f"road.V={V!r}"]
+            _main(
+                [
+                    "bound",
+                    os.path.join(CONFIGS, "bound_comfort.toml"),
+                    "--iterations",
+                    it,
+                    *road,
+                    "--out",
+                    sub,
+                ]
+            )
+            with open(os.path.join(sub, "bound.json")) as f:
+                b = json.load(f)
+            res["comfort"][f"{cls}{V:g}"] = b
+            ctrl = b["controllers"]
+            act = {n: c for n, c in ctrl.items() if n != "passive" and c["status"] == "ok"}
+            best = min(act, key=lambda n: act[n]["body_acc_wk_rms"])
+            r, rb = b["bound"]["ratio_to_passive"], act[best]["ratio_to_passive"]
+            cells = (
+                _g(ctrl["passive"]["body_acc_wk_rms"]),
+                f"{best}: {_g(rb['body_acc_wk_rms'])}",
+                *(_g(r[k]) for k in ("body_acc_wk_rms", "tyre_load_rms_ratio", "travel_max")),
+                "yes" if b["below_every_controller"] else "no",
+                f"{_g(100 * b['last10_rel_change'], 2)} %",
+            )
+            rows.append(f"| {cls} | {V:g} | " + " | ".join(cells) + " |")
+    results["bound"] = res
+    _roadclass_figure(res["comfort"], os.path.join(d, "roadclass.png"))
+    c = bj["controllers"]
+    act = {n: v["J"] for n, v in c.items() if v["status"] == "ok"}
+    lines = [
+        f"Paper scenario (eq (5) bump, the 2 cm steps), J of eq (17): the bound is {_g(bj['bound']['J'], 4)} "
+        f"(from `{bj['start']['controller']}`'s input, J {_g(bj['start']['value'], 4)}), against "
+        f"`pid` {_g(c['pid']['J'], 4)}, `fbl_tuned` {_g(c['fbl_tuned']['J'], 4)} and `fbl_2dof` "
+        f"{_g(c['fbl_2dof']['J'], 4)} (tyre contact not imposed: every controller's wheel leaves the road at "
+        "the bump); below every controller that runs to the end: "
+        f"{'yes' if bj['below_every_controller'] else 'no'} ({len(act)} of them).",
+        "",
+        "| class | V [m/s] | passive a_w [m/s^2] | best controller: a_w / passive | bound: a_w / passive "
+        "| bound: tyre load RMS / passive | bound: travel peak / passive | bound below every controller "
+        "| last 10 iterations: change |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+    return "\n".join(lines)
+
+
+def _roadclass_figure(comfort: dict, path: str) -> None:
+    """a_w / passive against the road class, one line per controller and speed, the bound shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(BOUND_SPEEDS), figsize=(10, 3.4), sharey=True)
+    x = np.arange(len(BOUND_ROADS))
+    for ax, V in zip(axes, BOUND_SPEEDS):
+        bs = [comfort[f"{c}{V:g}"] for c in BOUND_ROADS]
+        names = [n for n in bs[0]["controllers"] if n != "passive"]
+        for n in names:
+            ax.semilogy(
+                x,
+                [b["controllers"][n]["ratio_to_passive"]["body_acc_wk_rms"] for b in bs],
+                "o-",
+                lw=1,
+                label=n,
+            )
+        bound = [b["bound"]["ratio_to_passive"]["body_acc_wk_rms"] for b in bs]
+        ax.fill_between(x, 1e-2, bound, color="0.8", label="below the bound: no controller")
+        ax.semilogy(x, bound, "k-", lw=2, label="bound")
+        ax.axhline(1.0, color="k", ls=":", lw=1, label="passive")
+        ax.set(xticks=x, xticklabels=BOUND_ROADS, xlabel="ISO 8608 class", title=f"{V:g} m/s", ylim=(0.3, 30))
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("a_w / passive")
+    axes[-1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def section_bode(out: str, results: dict) -> str:
     """`python -m experiments.bode`'s responses (no figures): each controller's largest excited
     |z| of the sampled loop and, where stable, its body-acceleration peak."""
@@ -1211,6 +1337,7 @@ RUNNERS = {
     "roadclass": section_roadclass,
     "skytune": section_skytune,
     "tunerandom": section_tunerandom,
+    "bound": section_bound,
     "bode": section_bode,
     "perf": section_perf,
     "headline": section_headline,

@@ -56,7 +56,7 @@ def test_bound_beats_the_controller_it_starts_from():
     sc, scen = _scenario(1.0)
     runs = {}
     for name, c in sc.controllers.items():
-        if name in ("passive", "npc") or c.acting_on(sc.plant) != sc.plant:
+        if name in ("passive", "npc") or c.acting_on(sc.plant) is not sc.plant:
             continue
         sol, m = evaluate_jit(sc.plant, sc.road, c, sc.reference, sc.sim, sc.metrics)
         if int(m["status"]) == 0:

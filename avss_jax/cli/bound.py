@@ -38,13 +38,25 @@ def _finite(v):
     return v
 
 
+def _plateau(history) -> float | None:
+    ex = [r["exact"] for r in history]
+    if len(ex) < 11 or not (math.isfinite(ex[-11]) and math.isfinite(min(ex[-11:]))):
+        return None
+    return (ex[-11] - min(ex[-11:])) / ex[-11]
+
+
 def add_parser(subparsers):
     p = subparsers.add_parser("bound", help="the optimal-control bound of any controller on a scenario")
     add_config_args(p, "TOML config file (its scenario and the controllers to compare)", "results/bound")
     p.add_argument(
         "--objective", choices=("comfort", "J"), default="comfort", help="a_w (default) or J of eq (17)"
     )
-    p.add_argument("--start", default=None, help="controller whose recorded input starts the descent")
+    p.add_argument(
+        "--start",
+        default=None,
+        help="controller whose recorded input starts the descent, or 'best' (the active controller "
+        "with the lowest objective); default the zero input",
+    )
     p.add_argument("--iterations", type=int, default=200, help="L-BFGS iterations (default 200)")
     p.add_argument("--no-contact", action="store_true", help="let the tyre leave the road")
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress on stderr")
@@ -57,14 +69,29 @@ def run(args) -> int:
     from .plotting import bound_figure, bound_loss_figure
 
     cfg, scen = read_config(args.config, args.set, scenario=True)
-    if args.start is not None and args.start not in scen.controllers:
+    if args.start not in (None, "best") and args.start not in scen.controllers:
         raise UserError(f"--start: no controller named {esc(args.start)} in {esc(args.config)}")
-    if args.start is not None and scen.controllers[args.start].acting_on(scen.plant) != scen.plant:
+    if (
+        args.start not in (None, "best")
+        and scen.controllers[args.start].acting_on(scen.plant) is not scen.plant
+    ):
         raise UserError(f"--start: {esc(args.start)} runs another plant (the actuator bypassed)")
+    key = "body_acc_wk_rms" if args.objective == "comfort" else "J"
     runs, metrics = {}, {}
     for name, c in scen.controllers.items():
         sol, m = evaluate_jit(scen.plant, scen.road, c, scen.reference, scen.sim, scen.metrics)
         runs[name], metrics[name] = sol, {k: np.asarray(v) for k, v in m.items()}
+    # the controllers of this actuator (not the passive car's bypassed one) that ran to the end
+    active = {
+        n: float(m[key])
+        for n, m in metrics.items()
+        if scen.controllers[n].acting_on(scen.plant) is scen.plant and int(m["status"]) == 0
+    }
+    best = min(active, key=active.get) if active else None
+    if args.start == "best":
+        if best is None:
+            raise UserError("--start best: no controller of this actuator runs this scenario to the end")
+        args.start = best
     settings = BoundSettings(
         objective=args.objective, iterations=args.iterations, w_contact=0.0 if args.no_contact else 10.0
     )
@@ -88,7 +115,6 @@ def run(args) -> int:
         flush=True,
     )
     res = solve(problem, u0, settings, callback=progress)
-    key = "body_acc_wk_rms" if args.objective == "comfort" else "J"
     passive = metrics.get("passive")
 
     def entry(m):
@@ -114,6 +140,8 @@ def run(args) -> int:
         "controllers": controllers,
         "below_every_controller": bool(all(res.value <= v for v in active.values())),
         "iterations": args.iterations,
+        # the plateau: relative decrease of the exact value over the last 10 iterations
+        "last10_rel_change": _plateau(res.history),
     }
     with AtomicDir(args.out) as tmp:
         with open(os.path.join(tmp, "bound.json"), "w") as f:
