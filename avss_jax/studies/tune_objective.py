@@ -80,7 +80,8 @@ class Problem(eqx.Module):
     - `plants`, `roads`: the scenarios, batched along a leading axis (`make_scenarios`);
     - `reference`, `sim`, `metrics`: as in `avss run`;
     - `tune_prefilter`: `theta` has one more entry, the log of the prefilter pole (rad/s);
-    - `tune_sky`: `theta` has one more entry (the last), the log of a `SkyFBL`'s `sky` gain (s);
+    - `tune_sky`: `theta` has one more entry (after the prefilter pole's), the log of a `SkyFBL`'s
+      `sky` gain (s);
     - `n_members`: the scenarios are `n_members` consecutive jittered copies of each tuning
       scenario (`jitter`); the objective averages over each scenario's members first.
     - `train`: the Lie networks of an `NNTwoDOF` whose weights `theta` also holds (a subset of
