@@ -18,6 +18,7 @@ from avss_jax.cli.common import read_config
 from avss_jax.cli.tune import prepare
 from avss_jax.config import ConfigError
 from avss_jax.controllers.nnfbl_2dof import NNTwoDOF
+from avss_jax.sim.experiment import evaluate
 from avss_jax.studies.tune_objective import objective
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -90,3 +91,29 @@ def test_train_needs_reverse_mode_and_a_network_term():
         _problem(["tune.gradient=forward"])
     with pytest.raises(ConfigError, match="tune.train"):
         _problem(['tune.train=["f"]'])
+
+
+def test_initial_state_difference_is_amplified_at_rest_then_damped(paper):
+    """From exact rest the exact plant's `sqrt|v|` damper (infinite slope at zero strut velocity)
+    amplifies a 1e-13 m initial difference to tens of micrometres in both two-degree-of-freedom
+    laws (the Table 4 ensemble's spread of `nnfbl_2dof`'s overshoot); both damp it, the NN law
+    more slowly (docs/controllers.md#nnfbl_2dof)."""
+    sc = paper
+    dev = {}
+    for name in ("fbl_2dof", "nnfbl_2dof"):
+        ys = [
+            np.asarray(
+                _evaluate(sc.plant, sc.road, sc.controllers[name], sc.reference, sc.sim, sc.metrics, x0).y
+            )
+            for x0 in (jnp.zeros(6), jnp.zeros(6).at[1].set(1e-13))
+        ]
+        d = np.abs(ys[1] - ys[0])
+        dev[name] = (d[:250].max(), d[3250:3500].max())
+    for early, late in dev.values():
+        assert early > 1e-6 and late < early
+    assert dev["nnfbl_2dof"][1] > dev["fbl_2dof"][1]
+
+
+@eqx.filter_jit
+def _evaluate(plant, road, ctrl, reference, sim, metrics, x0):
+    return evaluate(plant, road, ctrl, reference, sim, metrics, x0)[0]
