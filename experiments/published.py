@@ -135,6 +135,8 @@ def _exact(old: str, new: str) -> str | None:
 
 
 _COUNT = re.compile(r"(?<![\w.])(\d+)\s*(?:/|of)\s*(\d+)(?![\w.])")
+# a cell "k1 / k2 of n" (two counts of the same n: the sweep's by-speed table) reads as both
+_PAIR = re.compile(r"(?<![\w.])(\d+)\s*/\s*(\d+)\s+of\s+(\d+)(?![\w.])")
 _VERDICT = re.compile(r"(\d+/\d+): (?:not met|fragile|met)")
 
 
@@ -162,7 +164,7 @@ def _chaotic(old: str, new: str) -> str | None:
     wo, wn = (_words(_VERDICT.sub(r"\1: verdict", s)) for s in (old, new))
     if wo != wn:
         return f"words differ: {old!r} -> {new!r}"
-    co, cn = _COUNT.findall(old), _COUNT.findall(new)
+    co, cn = (_COUNT.findall(_PAIR.sub(r"\1 of \3, \2 of \3", t)) for t in (old, new))
     for (ko, no), (kn, nn) in zip(co, cn):
         if no != nn or abs(int(kn) - int(ko)) > _count_tol(int(ko), int(no)):
             return f"{ko} of {no} -> {kn} of {nn} in {old!r}, outside the binomial spread"

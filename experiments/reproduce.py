@@ -120,19 +120,35 @@ FIGURES = {
 # How a fresh run is compared with each published block (`experiments/published.py`); a section
 # not named here is exact. Chaotic: the travel-only FBLs (`fbl_fast`, `fbl_tuned`, the `fbl` of the
 # sweep), NN predictive control and the continuous NN-FBL, which a 1e-14 change of the plant moves
-# by millimetres after the bump (the `tail` block); free: the poles at which a tuner on such a loop
-# stops, and its iteration count. The contracting loops (PID, `fbl_paper`, `fbl_2dof`, the
-# discrete NNFBLs, the open loop) are exact.
-_CHAOTIC_CONTROLLERS = ("fbl_fast", "fbl_tuned", "npc", "nnfbl_lie")
+# by millimetres after the bump (the `tail` block), and `nnfbl_2dof`, whose loop contracts under a
+# change of the plant but from exact rest keeps ~1e-5 m of a 1e-13 m initial difference (the exact
+# damper's infinite slope at rest: docs/controllers.md#nnfbl_2dof), so that its last digits follow
+# the rounding; free: the poles at which a tuner on such a loop stops, and its iteration count.
+# The contracting loops (PID, `fbl_paper`, `fbl_2dof`, the discrete NNFBLs, the open loop) are exact.
+_CHAOTIC_CONTROLLERS = ("fbl_fast", "fbl_tuned", "npc", "nnfbl_lie", "nnfbl_2dof")
 POLICIES: dict[str, published.Policy] = {
     "paper": published.Policy(chaotic=(*_CHAOTIC_CONTROLLERS, "re:^Nominal runs")),
     # the 1e-14 column is rounding (contracting) or chaos; the cost is this machine's timing
     "nncontrol": published.Policy(
-        chaotic=(r"re:^\| `(npc|nnfbl_lie|fbl_tuned)`", r"re:^`npc`'s J"),
+        chaotic=(r"re:^\| `(npc|nnfbl_lie|fbl_tuned|nnfbl_2dof)`", r"re:^`npc`'s J"),
         free=("1e-14 of ms moves y by [m]", "ms per trajectory"),
     ),
     "tail": published.Policy(chaotic=("fbl_tuned", "fbl_fast", "re:^Chaos")),
-    "sweep": published.Policy(chaotic=("fbl", "npc")),
+    "sweep": published.Policy(chaotic=("fbl", "npc", "nnfbl_2dof")),
+    # which iterates are feasible sits near the settling and overshoot bounds (neighbouring
+    # iterates settle within 0.6 mm and beyond 5 mm), and the NN-Lie loop fails at the bump: the
+    # selection's numbers and that row are draws of the rounding; test_reproduce asserts the claims
+    "nntune": published.Policy(
+        chaotic=(r"re:^\| F~",),
+        free=(
+            "selected (validated: targets and settling)",
+            "J (mean)",
+            "rise [s]",
+            "overshoot [%]",
+            "settling [mm]",
+            "G~ fit (1 - NRMSE)",
+        ),
+    ),
     "tune": published.Policy(
         chaotic=(r"re:^\| \w+ \| (after|selected) \|", "re:^Robust tuning"),
         free=("poles (rad/s)", "validation members meeting"),

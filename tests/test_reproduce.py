@@ -108,6 +108,15 @@ def test_chaotic_parts_compare_verdicts_and_spreads():
     assert published.disagreements(TABLE, poles, published.Policy(chaotic=("fbl_fast",)))
 
 
+def test_a_pair_of_counts_of_one_total_reads_as_two_counts():
+    """A by-speed cell "meets / beats of n" (the sweep block) holds two counts of n, each
+    compared within its binomial spread (not one count "meets of beats")."""
+    table = "| V | nnfbl_2dof |\n|---|---|\n| 5 | 8 / 6 of 8 |"
+    policy = published.Policy(chaotic=("nnfbl_2dof",))
+    assert published.disagreements(table, table.replace("8 / 6", "7 / 6"), policy) == []
+    assert len(published.disagreements(table, table.replace("8 / 6", "8 / 0"), policy)) == 1
+
+
 def test_a_changed_line_count_is_a_disagreement():
     assert published.disagreements(TABLE, TABLE + "\nmore") == ["5 lines published, 6 rendered"]
 
