@@ -171,11 +171,21 @@ def loss_figure(history, path, selected=None):
     ax.semilogy(it, [r["J"] for r in history], label="J (smooth plant)")
     if "val_J_mean" in history[0]:
         ax.semilogy(it, [r["val_J_mean"] for r in history], label="J (exact plant, validation mean)")
+    _finish_history(fig, ax, path, selected, xlabel="iteration", ylabel="loss", title="Tuning history")
+
+
+def _finish_history(fig, ax, path, selected, **labels):
+    """The end of a descent's figure (`loss_figure`, `bound_loss_figure`): the selected iterate
+    marked, the labels, grid and legend, written to `path`."""
     if selected is not None:
         ax.axvline(selected, color="k", ls=":", lw=1, label=f"selected (iteration {selected})")
-    ax.set(xlabel="iteration", ylabel="loss", title="Tuning history")
+    ax.set(**labels)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    _tight_save(fig, path)
+
+
+def _tight_save(fig, path):
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -188,13 +198,8 @@ def bound_loss_figure(history, path, selected, key):
     ax.semilogy(it, [r["loss"] for r in history], label="loss (smoothed plant, penalties)")
     ex = [r["exact"] if np.isfinite(r["exact"]) else np.nan for r in history]
     ax.semilogy(it, ex, label=f"{'a_w [m/s^2]' if key != 'J' else 'J'} (exact plant)")
-    ax.axvline(selected, color="k", ls=":", lw=1, label=f"selected (iteration {selected})")
-    ax.set(xlabel="L-BFGS iteration", ylabel="value", title="Optimal-control bound: descent")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    labels = dict(xlabel="L-BFGS iteration", ylabel="value", title="Optimal-control bound: descent")
+    _finish_history(fig, ax, path, selected, **labels)
 
 
 def bound_figure(t, acc: dict, us: dict, u_max, path):
@@ -212,6 +217,4 @@ def bound_figure(t, acc: dict, us: dict, u_max, path):
     a2.set(xlabel="t [s]", ylabel="u [mm]")
     a2.legend(fontsize=8)
     a2.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _tight_save(fig, path)

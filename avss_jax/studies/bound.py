@@ -184,9 +184,9 @@ def solve(
     require_x64("bound.solve")
     n = scen.sim.n_steps
     u_max = scen.plant.u_max
-    theta = theta_of(jnp.zeros(n) if u0 is None else jnp.asarray(u0, dtype=float), u_max)
-    # iterate 0 scores the start itself, unclipped (a controller's run, saturated samples too)
     u_start = jnp.zeros(n) if u0 is None else jnp.asarray(u0, dtype=float)
+    theta = theta_of(u_start, u_max)
+    # iterate 0 scores the start itself, unclipped (a controller's run, saturated samples too)
     opt = optax.lbfgs(memory_size=settings.memory)
     state = opt.init(theta)
     history, best, best_v, best_i = [], np.asarray(u_start), np.inf, 0
