@@ -116,6 +116,13 @@ MEANINGS: dict[str, dict[str, str]] = {
         "direction": "the loop's sign: -1 (reverse acting) because a positive `u` extends the strut",
         "saturate": "clip `u` to `±u_max`",
     },
+    "Preview": {
+        "gains": "state-feedback gains `K` on the scaled travel, tyre deflection, body and wheel "
+        "velocities, pressure and spool (`avss_jax/controllers/preview.py`)",
+        "taps": "preview taps `F` on the road ahead `w(t + j spacing) - w(t)`, j = 1..n, over 1 cm",
+        "spacing": "time between previewed road samples, s",
+        "u_max": "input limit (`u = u_max tanh(...)`)",
+    },
     "AbstractFBLConfig": {
         "poles": "the four closed-loop poles of the error dynamics (eq (42)), rad/s; default the "
         "paper's (39)",
@@ -170,8 +177,11 @@ MEANINGS: dict[str, dict[str, str]] = {
         "are the design model's",
     },
     "TuneConfig": {
-        "controller": "name of the `fbl`, `fbl_sky`, `fbl_2dof` or `nnfbl_2dof` controller to tune "
-        "(default: the only one)",
+        "controller": "name of the `fbl`, `fbl_sky`, `fbl_2dof`, `nnfbl_2dof` or `preview` controller "
+        "to tune (default: the only one; `preview` is tuned for the ride on random roads)",
+        "start": '`preview`: start from the configured gains (`"config"`) or from their fit to the '
+        'bound\'s inputs on the first tuning road (`"bound"`)',
+        "bound_iterations": '`preview` with `start = "bound"`: L-BFGS iterations of the bound',
         "factors": "pole parameterisation, one factor per real pole (`real`) or conjugate pair (`pair`)",
         "s_max": "speed bound of the poles, rad/s (0: none)",
         "iterations": "optimiser steps",
@@ -182,10 +192,12 @@ MEANINGS: dict[str, dict[str, str]] = {
         "patience": "stop after this many iterations without a better feasible iterate (0: never)",
         "prefilter": "tune the prefilter pole too",
         "sky": "tune the `sky` gain of a `fbl_sky` / `fbl_2dof` / `nnfbl_2dof` controller too",
-        "members": "bumps per scenario in the objective, start and speed jittered",
+        "members": "bumps per scenario in the objective, start and speed jittered (`preview`: "
+        "tuning roads, phases from `seed`)",
         "jitter_t_start": "jitter of the bump's start, s",
         "jitter_V": "relative jitter of the speed",
-        "validate_members": "perturbed exact-plant runs that validate every iterate",
+        "validate_members": "perturbed exact-plant runs that validate every iterate (`preview`: "
+        "validation roads, phases from `seed + 1000`)",
         "seed": "seed of the jitter (the validation uses `seed + 1`)",
         "scenarios": "the tuning grid `[tune.scenarios]` (absent: the config's own scenario)",
         "holdout": "the held-out grid `[tune.holdout]` (absent: none)",
@@ -226,6 +238,8 @@ MEANINGS: dict[str, dict[str, str]] = {
         "w_settle": "weight of the settling term on the `settle_dev` window",
         "settle_target": "settling bound, m: scales the term, and bounds `settle_dev` in the "
         "validation (0: none)",
+        "tyre_target": "`preview`: bound on every validation road's RMS tyre load over the passive "
+        "car's (0: none)",
     },
     "IdentifySettings": {
         "seed": "seed of the excitation and the initial weights",

@@ -50,6 +50,7 @@ own output folder (`run_paper/`, `tune/`, `tune_robust/`).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -94,6 +95,7 @@ SECTIONS = (
     "skytune",
     "tunerandom",
     "bound",
+    "comfortlaw",
     "bode",
     "perf",
     "headline",
@@ -162,6 +164,8 @@ POLICIES: dict[str, published.Policy] = {
     # follow the rounding; the claims (below every controller, the plateau) are asserted on
     # results.json by tests/test_reproduce.py
     "bound": published.Policy(chaotic=("re:.",)),
+    # the comfort law's loop contracts: its 1e-14 column is rounding
+    "comfortlaw": published.Policy(free=("1e-14 of ms moves y by [m]",)),
     "comfort": published.Policy(chaotic=(r"re:^\| [^|]+ \| (fbl_fast|fbl_tuned) \|", "re:^Active entries")),
 }
 
@@ -1032,9 +1036,13 @@ def section_skytune(out: str, results: dict) -> str:
     return "\n".join(lines)
 
 
-BOUND_ROADS = ("A", "B", "C")
+BOUND_ROADS = ("A", "B", "C", "D")
 BOUND_SPEEDS = (10.0, 20.0, 30.0)
 BOUND_ITERATIONS = 150
+# classes where the passive car's own wheel leaves the road (class D: 0.06 s of the 2 s at 20 m/s),
+# so that a bound held to tyre contact has no feasible input: there it is not
+BOUND_NO_CONTACT = ("D",)
+COMFORT_LAW = "preview"  # configs/bound_comfort.toml's comfort law; the others track travel
 
 
 def section_bound(out: str, results: dict) -> str:
@@ -1066,6 +1074,8 @@ def section_bound(out: str, results: dict) -> str:
         for V in BOUND_SPEEDS:
             sub = os.path.join(d, f"{cls}{V:g}")
             road = ["--set", f'road.road_class="{cls}"', "--set", f"road.V={V!r}"]
+            if cls in BOUND_NO_CONTACT:
+                road.append("--no-contact")
             _main(
                 [
                     "bound",
@@ -1081,13 +1091,15 @@ def section_bound(out: str, results: dict) -> str:
                 b = json.load(f)
             res["comfort"][f"{cls}{V:g}"] = b
             ctrl = b["controllers"]
-            act = {n: c for n, c in ctrl.items() if n != "passive" and c["status"] == "ok"}
-            best = min(act, key=lambda n: act[n]["body_acc_wk_rms"])
-            r, rb = b["bound"]["ratio_to_passive"], act[best]["ratio_to_passive"]
+            trackers = {
+                n: c for n, c in ctrl.items() if n not in ("passive", COMFORT_LAW) and c["status"] == "ok"
+            }
+            best = min(trackers, key=lambda n: trackers[n]["body_acc_wk_rms"])
             cells = (
                 _g(ctrl["passive"]["body_acc_wk_rms"]),
-                f"{best}: {_g(rb['body_acc_wk_rms'])}",
-                *(_g(r[k]) for k in ("body_acc_wk_rms", "tyre_load_rms_ratio", "travel_max")),
+                _ratios(ctrl[COMFORT_LAW]),
+                f"{best}: {_ratios(trackers[best])}",
+                _ratios(b["bound"]),
                 "yes" if b["below_every_controller"] else "no",
                 f"{_g(100 * b['last10_rel_change'], 2)} %",
             )
@@ -1104,13 +1116,79 @@ def section_bound(out: str, results: dict) -> str:
         "the bump); below every controller that runs to the end: "
         f"{'yes' if bj['below_every_controller'] else 'no'} ({len(act)} of them).",
         "",
-        "| class | V [m/s] | passive a_w [m/s^2] | best controller: a_w / passive | bound: a_w / passive "
-        "| bound: tyre load RMS / passive | bound: travel peak / passive | bound below every controller "
-        "| last 10 iterations: change |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "Each entry `a / t / s` is a ratio to the passive car on the same road: Wk-weighted RMS body "
+        "acceleration `a_w`, RMS dynamic tyre load, and travel peak (the stroke used); `(status)` marks "
+        "a run that did not reach the end.",
+        "",
+        f"| class | V [m/s] | passive a_w [m/s^2] | `{COMFORT_LAW}` (comfort law) | best travel tracker "
+        "| bound | bound below every controller | last 10 iterations: change |",
+        "|---|---|---|---|---|---|---|---|",
         *rows,
     ]
     return "\n".join(lines)
+
+
+def section_comfortlaw(out: str, results: dict) -> str:
+    """`avss tune configs/tune_preview.toml` (the comfort law: its start fitted to the bound, its
+    selection on the validation roads), then the tuned law of `configs/comfort_iso.toml` on 5 s of
+    each of `BOUND_ROADS` at 20 m/s with no travel steps, against the passive car, with its
+    sensitivity to 1e-14 of the sprung mass."""
+    from avss_jax.config import build
+    from avss_jax.sim.experiment import evaluate_jit
+
+    d = os.path.join(out, "tune_preview")
+    _main(["tune", os.path.join(CONFIGS, "tune_preview.toml"), "--out", d, "--quiet"])
+    with open(os.path.join(d, "metrics.json")) as f:
+        m = json.load(f)
+    b, a = m["before"], m["after"]
+    res = {"tune": m, "roads": {}}
+    rows = []
+    for cls in BOUND_ROADS:
+        sets = [f'road.road_class="{cls}"', "road.V=20.0", "reference.levels=[0.0,0.0,0.0]", "ensemble.n=0"]
+        cfg = cli.read_config(os.path.join(CONFIGS, "comfort_iso.toml"), sets)
+        runs = {}
+        for rel in (0.0, 1e-14):
+            c = copy.deepcopy(cfg)
+            c["plant"]["ms"] = float(c["plant"]["ms"]) * (1 + rel)
+            sc = build(c)
+            runs[rel] = {
+                n: evaluate_jit(sc.plant, sc.road, sc.controllers[n], sc.reference, sc.sim, sc.metrics)
+                for n in ("passive", COMFORT_LAW)
+            }
+        (sol, mc), (_, mp) = runs[0.0][COMFORT_LAW], runs[0.0]["passive"]
+        dy = float(np.max(np.abs(np.asarray(runs[1e-14][COMFORT_LAW][0].y) - np.asarray(sol.y))))
+        r = {k: float(mc[k]) / float(mp[k]) for k in ("body_acc_wk_rms", "tyre_load_rms_ratio", "travel_max")}
+        status = "ok" if int(mc["status"]) == 0 else f"status {int(mc['status'])}"
+        res["roads"][cls] = {**r, "status": status, "dy_1e-14_m": dy, "travel_max_m": float(mc["travel_max"])}
+        rows.append(
+            f"| {cls} | {_g(float(mp['body_acc_wk_rms']))} | {_g(r['body_acc_wk_rms'])} | "
+            f"{_g(r['tyre_load_rms_ratio'])} | {_g(1e3 * float(mc['travel_max']))} | {status} | {_g(dy, 2)} |"
+        )
+    results["comfortlaw"] = res
+    start = m["start"]
+    lines = [
+        f"`avss tune configs/tune_preview.toml` (class B, 20 m/s): the law fitted to the bound's inputs "
+        f"(bound a_w {_g(start.get('bound_a_w'))} m/s^2 on tuning road 0) rides at a_w / passive "
+        f"{_g(b['aw_ratio_mean'])} (worst {_g(b['aw_ratio_max'])}) on the {b['n']} validation roads; the "
+        f"selected iterate ({m['selection']['iteration']} of {m['selection']['iterations_run']}) at "
+        f"{_g(a['aw_ratio_mean'])} (worst {_g(a['aw_ratio_max'])}), tyre load at most "
+        f"{_g(a['tyre_ratio_max'])} x passive's.",
+        "",
+        "The tuned law (`configs/comfort_iso.toml`), 5 s at 20 m/s, no travel steps, as ratios to passive:",
+        "",
+        "| class | passive a_w [m/s^2] | a_w / passive | tyre load RMS / passive | travel peak [mm] "
+        "| status | 1e-14 of ms moves y by [m] |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+    ]
+    return "\n".join(lines)
+
+
+def _ratios(entry: dict) -> str:
+    """`a_w / tyre / travel` of a bound.json entry as ratios to passive."""
+    r = entry["ratio_to_passive"]
+    text = " / ".join(_g(r[k]) for k in ("body_acc_wk_rms", "tyre_load_rms_ratio", "travel_max"))
+    return text if entry["status"] == "ok" else f"{text} ({entry['status']})"
 
 
 def _roadclass_figure(comfort: dict, path: str) -> None:
@@ -1354,6 +1432,7 @@ RUNNERS = {
     "skytune": section_skytune,
     "tunerandom": section_tunerandom,
     "bound": section_bound,
+    "comfortlaw": section_comfortlaw,
     "bode": section_bode,
     "perf": section_perf,
     "headline": section_headline,

@@ -236,7 +236,7 @@ def test_bound_is_below_every_controller_and_on_its_plateau(reproduced):
     controllers only."""
     _, _, results = reproduced
     b = results["bound"]
-    assert len(b["comfort"]) == 9
+    assert len(b["comfort"]) == 12
     for key, r in [("paper_J", b["paper_J"]), *b["comfort"].items()]:
         assert r["below_every_controller"] and r["bound"]["status"] == "ok", (key, r["bound"])
         assert r["last10_rel_change"] is not None and r["last10_rel_change"] >= 0

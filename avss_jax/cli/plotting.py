@@ -174,6 +174,20 @@ def loss_figure(history, path, selected=None):
     _finish_history(fig, ax, path, selected, xlabel="iteration", ylabel="loss", title="Tuning history")
 
 
+def comfort_tune_figure(history, path, selected=None):
+    """`avss tune`'s history for a `preview` controller: the objective and the comfort and tyre
+    ratios to passive, on the smoothed plant (tuning roads) and the exact plant (validation)."""
+    it = [r["iteration"] for r in history]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(it, [r["loss"] for r in history], label="objective")
+    ax.plot(it, [r["aw_ratio"] for r in history], label="a_w / passive (tuning roads)")
+    ax.plot(it, [r["val_aw_ratio_mean"] for r in history], label="a_w / passive (exact, validation)")
+    ax.plot(it, [r["val_tyre_ratio_max"] for r in history], label="tyre load / passive (worst validation)")
+    ax.axhline(1.0, color="k", lw=0.6)
+    labels = dict(xlabel="iteration", ylabel="value", title="Comfort tuning history")
+    _finish_history(fig, ax, path, selected, **labels)
+
+
 def _finish_history(fig, ax, path, selected, **labels):
     """The end of a descent's figure (`loss_figure`, `bound_loss_figure`): the selected iterate
     marked, the labels, grid and legend, written to `path`."""

@@ -51,6 +51,7 @@ from ..studies.tune_scenarios import jitter, make_scenarios
 from ..studies.tune_settings import TuneConfig, TuneSettings
 from ..studies.tune_validation import Validation, evaluate_set, trajectory, validate
 from .common import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
+from .tune_comfort import run_comfort
 
 
 def resolve_tune(cfg: dict) -> dict:
@@ -70,14 +71,18 @@ def resolve_tune(cfg: dict) -> dict:
         values = read(cls, given, "tune")
         construct(cls, "tune", **copy.deepcopy(values))  # its __check_init__ validates
         t.update(values)
-    fbls = [c for c in cfg["controllers"] if c["kind"] in ("fbl", "fbl_sky", "fbl_2dof", "nnfbl_2dof")]
+    fbls = [c for c in cfg["controllers"] if c["kind"] in TUNABLE]
     if "controller" not in t:
         if len(fbls) != 1:
-            raise ConfigError("tune.controller: name the fbl controller to tune")
+            raise ConfigError(f"tune.controller: name the controller to tune (kind {', '.join(TUNABLE)})")
         t["controller"] = fbls[0]["name"]
     if t["controller"] not in [c["name"] for c in fbls]:
-        raise ConfigError(f"tune.controller: no fbl controller named {t['controller']!r}")
+        raise ConfigError(
+            f"tune.controller: no controller named {t['controller']!r} of kind {', '.join(TUNABLE)}"
+        )
     kind = next(c for c in fbls if c["name"] == t["controller"])
+    if kind["kind"] == "preview":
+        return _resolve_comfort(cfg, raw, t)
     if t["train"] and kind["kind"] != "nnfbl_2dof":
         raise ConfigError(
             f"tune.train: trains the Lie networks of an nnfbl_2dof controller; "
@@ -101,6 +106,37 @@ def resolve_tune(cfg: dict) -> dict:
     uses_road = any(k in g for g in (t["scenarios"], t["holdout"]) for k in ("V", "a"))
     if uses_road and cfg["road"]["kind"] != "bump":
         raise ConfigError("tune.scenarios: V and a need road.kind = 'bump'")
+    return t
+
+
+TUNABLE = ("fbl", "fbl_sky", "fbl_2dof", "nnfbl_2dof", "preview")
+# `[tune]` keys of the pole tuner that a `preview` controller's tuning does not read
+_POLE_KEYS = (
+    "factors",
+    "s_max",
+    "prefilter",
+    "sky",
+    "train",
+    "net_step",
+    "jitter_t_start",
+    "jitter_V",
+    "holdout",
+)
+
+
+def _resolve_comfort(cfg: dict, raw: dict, t: dict) -> dict:
+    """The checks of `resolve_tune` for a `preview` controller (`avss_jax.studies.comfort_tune`)."""
+    for k in _POLE_KEYS:
+        if k in raw:
+            raise ConfigError(f"tune.{k}: does not apply to a preview controller (tuned for the ride)")
+    if cfg["road"]["kind"] != "iso8608":
+        raise ConfigError("road.kind: tuning a preview controller needs random roads ('iso8608')")
+    if any(k in t["scenarios"] for k in ("a", "ms")):
+        raise ConfigError("tune.scenarios: a preview controller is tuned over road speeds V only")
+    if t["validate_members"] < 1:
+        raise ConfigError("tune.validate_members: a preview controller's selection needs >= 1 road")
+    if t["gradient"] == "forward" and "gradient" not in raw:
+        t["gradient"] = "reverse"  # one tangent per gain forward: reverse is the default here
     return t
 
 
@@ -187,6 +223,9 @@ def run(args) -> int:
     from .plotting import control_figure, loss_figure, travel_figure
 
     cfg, scen = read_config(args.config, args.set, scenario=True)
+    t = resolve_tune(cfg)
+    if next(c for c in cfg["controllers"] if c["name"] == t["controller"])["kind"] == "preview":
+        return run_comfort(args, cfg, scen, t)
     prep = prepare(cfg, scen)
     t, param, settings, rows = prep["t"], prep["param"], prep["settings"], prep["rows"]
     problem, theta0, validation, hold, opt = (

@@ -39,6 +39,7 @@ from ..controllers.nnfbl_2dof import NNTwoDOFConfig
 from ..controllers.nnfbl_continuous import NNFBLContinuousConfig
 from ..controllers.npc import NPCConfig
 from ..controllers.pid import PID
+from ..controllers.preview import Preview
 from ..model.params import ParameterError, PlantParams
 from ..model.reference import StepSequence
 from ..model.roads import AbstractRoad, Bump, Flat, ISO8608Road, Sine, Step
@@ -71,6 +72,7 @@ CONTROLLERS = {
     "npc": NPCConfig,
     "nnfbl_continuous": NNFBLContinuousConfig,
     "nnfbl_2dof": NNTwoDOFConfig,  # fbl_2dof with Lie networks for Lf^4 h and/or Lg Lf^3 h
+    "preview": Preview,  # a comfort law: state feedback plus the road ahead
 }
 # Sections that other commands own; `avss run` validates them only as tables.
 FOREIGN_SECTIONS = ("sweep", "tune", "identify")

@@ -22,12 +22,15 @@ class Measurement(eqx.Module):
       NNFBL);
     - `x`: the full state, for state-feedback controllers (exact FBL);
     - `w`: the road height (m). Not measurable on a car: only controllers with an explicit
-      disturbance feed-forward option read it.
+      disturbance feed-forward option read it;
+    - `ahead`: the road heights at `t_k + s` for the offsets `s` of the controller's `preview()`
+      (m; a look-ahead sensor), `None` for a controller without preview.
     """
 
     y: Float[Array, ""]
     x: Float[Array, " 6"]
     w: Float[Array, ""]
+    ahead: Float[Array, " p"] | None = None
 
 
 class AbstractController(eqx.Module):
@@ -72,6 +75,11 @@ class AbstractController(eqx.Module):
         if not (keep and isinstance(new, dict)):
             return _where(alive, new, old)
         return {k: old[k] if k in keep else _where(alive, v, old[k]) for k, v in new.items()}
+
+    def preview(self) -> tuple[float, ...]:
+        """The offsets `s` (s, > 0; static) of the road heights `w(t_k + s)` that `step` reads in
+        `Measurement.ahead`: a road-preview sensor. `()` (the default): no preview."""
+        return ()
 
     def acting_on(self, plant: PlantParams) -> PlantParams:
         """The plant this controller runs: `plant` itself, unless the controller changes the

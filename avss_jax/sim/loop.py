@@ -6,8 +6,9 @@ the tuner's validation) runs a batch with the metrics accumulated in the carry
 (`avss_jax.sim.online`) and nothing stored per sample; the tuner's rollout runs it in
 `jax.checkpoint`-ed segments.
 
-**One sample** `k` at `t_k = k Ts`: the controller reads `Measurement(y, x, w)` and the reference
-`r(t_k)`, its input is applied through a zero-order hold, and `simulator.advance` integrates the
+**One sample** `k` at `t_k = k Ts`: the controller reads `Measurement(y, x, w, ahead)` (`ahead`:
+the road at `t_k` plus its `preview()` offsets, for a controller with road preview) and the
+reference `r(t_k)`, its input is applied through a zero-order hold, and `simulator.advance` integrates the
 plant to `t_{k+1}`. Failures are values, never exceptions, so a batch is never aborted: the
 first of a non-finite input, a solver failure, a non-finite state or `|y| > travel_limit` sets
 the `Status` and `k_fail = k`, after which the state and the controller are frozen and `u = 0`.
@@ -121,15 +122,24 @@ def run(
             controller, plant
         )
 
-    def ctrl_step(ctrl, cstate, alive, t, y, x, w, r):
-        u, new = ctrl.step(cstate, t, Measurement(y=y, x=x, w=w), r)
+    offsets = tuple(float(s) for s in controller.preview())
+
+    def road_ahead(t):  # `(p,) + bshape`, or None without preview
+        if not offsets:
+            return None
+        return jnp.stack([jnp.broadcast_to(road_at(t + s), bshape) for s in offsets])
+
+    def ctrl_step(ctrl, cstate, alive, t, y, x, w, ahead, r):
+        u, new = ctrl.step(cstate, t, Measurement(y=y, x=x, w=w, ahead=ahead), r)
         return u, ctrl.freeze(alive, new, cstate)
 
     if batch is None:
         cstep = ctrl_step
     else:
         cstep = eqx.filter_vmap(
-            ctrl_step, in_axes=(c_ax, 0, 0, None, 0, 1, 0, 0 if _batched(ref_ax) else None), axis_size=batch
+            ctrl_step,
+            in_axes=(c_ax, 0, 0, None, 0, 1, 0, 1 if offsets else None, 0 if _batched(ref_ax) else None),
+            axis_size=batch,
         )
 
     ks = jnp.arange(n)
@@ -193,7 +203,9 @@ def run(
         y = x[1] - x[0]
         w = road_at(t)
         alive = status == Status.OK
-        u, cstate_next = cstep(controller, cstate, alive, t, y, x, jnp.broadcast_to(w, bshape), r)
+        u, cstate_next = cstep(
+            controller, cstate, alive, t, y, x, jnp.broadcast_to(w, bshape), road_ahead(t), r
+        )
         u_ok = jnp.isfinite(u)
         u_applied = jnp.where(alive & u_ok, u, 0.0)
         if batch is not None:

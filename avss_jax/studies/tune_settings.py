@@ -16,7 +16,7 @@ AGGREGATES = ("mean", "softmax", "cvar")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
 
 
-_NONNEG_SETTINGS = ("model_pole", "s_min", "rise_target", "overshoot_target", "settle_target")
+_NONNEG_SETTINGS = ("model_pole", "s_min", "rise_target", "overshoot_target", "settle_target", "tyre_target")
 
 
 class TuneSettings(eqx.Module):
@@ -63,6 +63,9 @@ class TuneSettings(eqx.Module):
       independent of the horizon; the default, since a pole set has only 4 parameters) or
       `"reverse"` (reverse mode through the segment-checkpointed `rollout`).
     - `segment`: samples per checkpointed segment for `"reverse"` (0: about `sqrt(n)`).
+    - `tyre_target`: for the comfort law (kind `preview`, `avss_jax.studies.comfort_tune`), the
+      validation's bound on every run's RMS dynamic tyre load as a ratio to the passive car's
+      (0: none).
     - `rise_target`, `overshoot_target`: the requirements the tuner aims at, tighter than
       `metrics.rise_max` / `metrics.overshoot_max` (0: those). They replace the requirements in
       the rise and overshoot penalties and in the validation that selects the result (`tune`), so
@@ -94,6 +97,7 @@ class TuneSettings(eqx.Module):
     overshoot_target: float = 0.0
     w_settle: float = 0.0
     settle_target: float = 0.0
+    tyre_target: float = 0.0
 
     def __check_init__(self):
         for f in dataclasses.fields(self):
@@ -154,7 +158,14 @@ class TuneConfig(eqx.Module):
     """The `[tune]` keys of `avss tune` besides the objective's own (`TuneSettings`, whose fields
     are keys of the same table):
 
-    - `controller`: the `fbl` or `fbl_sky` controller to tune (default: the only one);
+    - `controller`: the `fbl`, `fbl_sky`, `fbl_2dof`, `nnfbl_2dof` or `preview` controller to tune
+      (default: the only one). A `preview` controller is tuned for the ride on random roads
+      (`avss_jax.studies.comfort_tune`): `members` tuning roads and `validate_members` validation
+      roads, their phases from `seed`; the pole, prefilter, sky, network and jitter keys do not
+      apply;
+    - `start`, `bound_iterations`: a `preview` controller's start: its configured gains
+      (`"config"`) or their fit to the bound's inputs on the first tuning road (`"bound"`,
+      `bound_iterations` L-BFGS iterations of `avss_jax.studies.bound.solve`);
     - `factors`, `s_max`: the `PoleParam` of the poles (its start: the controller's poles);
     - `iterations`, `optimizer`, `learning_rate`, `clip`, `schedule` (`make_optimizer`),
       `patience` (`tune`'s stopping rule, 0: none);
@@ -187,10 +198,16 @@ class TuneConfig(eqx.Module):
     holdout: ScenarioGrid = ScenarioGrid()
     train: tuple[str, ...] = ()
     net_step: float = 1e-2
+    start: str = "config"
+    bound_iterations: int = 100
 
     def __check_init__(self):
         if any(n not in ("f", "g") for n in self.train) or len(set(self.train)) != len(self.train):
             raise ParameterError("train", f"must be a subset of ['f', 'g'], got {list(self.train)}")
+        if self.start not in ("config", "bound"):
+            raise ParameterError("start", f"must be 'config' or 'bound', got {self.start!r}")
+        if self.bound_iterations < 1:
+            raise ParameterError("bound_iterations", f"must be >= 1, got {self.bound_iterations}")
         if not self.net_step > 0:
             raise ParameterError("net_step", f"must be > 0, got {self.net_step}")
         if not self.factors or any(f not in FACTORS for f in self.factors):
