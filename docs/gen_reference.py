@@ -36,6 +36,8 @@ MEANINGS: dict[str, dict[str, str]] = {
         "ks_lin": "linear suspension spring, N/m: spring force `ks_lin d + ks_nl d^3`, `d = x2 - x1`",
         "ks_nl": "cubic suspension spring coefficient, N/m^3",
         "kt": "tyre stiffness, N/m",
+        "tyre": '`"linear"`: the paper\'s tyre spring (default); `"unilateral"`: a tyre that leaves the '
+        "road instead of pulling the wheel down (docs/model.md#tyre)",
         "bs_lin": "linear damping, N s/m: damper force "
         "`bs_lin v - bs_sym abs(v) + bs_nl sgn(v) sqrt(abs(v))`",
         "bs_nl": "damping of the `sgn(v) sqrt(abs(v))` term",

@@ -96,6 +96,7 @@ SECTIONS = (
     "tunerandom",
     "bound",
     "comfortlaw",
+    "tyre",
     "bode",
     "perf",
     "headline",
@@ -166,6 +167,7 @@ POLICIES: dict[str, published.Policy] = {
     "bound": published.Policy(chaotic=("re:.",)),
     # the comfort law's loop contracts: its 1e-14 column is rounding
     "comfortlaw": published.Policy(free=("1e-14 of ms moves y by [m]",)),
+    "tyre": published.Policy(chaotic=_CHAOTIC_CONTROLLERS),
     "comfort": published.Policy(chaotic=(r"re:^\| [^|]+ \| (fbl_fast|fbl_tuned) \|", "re:^Active entries")),
 }
 
@@ -1184,6 +1186,50 @@ def section_comfortlaw(out: str, results: dict) -> str:
     return "\n".join(lines)
 
 
+def section_tyre(out: str, results: dict) -> str:
+    """`avss run configs/paper.toml` (the bump, every Table 4 controller) and the comfort law on
+    class B at 20 m/s (no steps), each with the paper's linear tyre and with `plant.tyre =
+    "unilateral"`."""
+    res, rows = {}, []
+    for tyre in ("linear", "unilateral"):
+        d = os.path.join(out, f"tyre_{tyre}")
+        sets = ["--set", f'plant.tyre="{tyre}"', "--set", "ensemble.n=0"]
+        _main(["run", os.path.join(CONFIGS, "paper.toml"), *sets, "--out", d])
+        with open(os.path.join(d, "metrics.json")) as f:
+            res[tyre] = {n: v for n, v in json.load(f).items() if isinstance(v, dict) and "J" in v}
+        d = os.path.join(out, f"tyre_{tyre}_comfort")
+        road = ["--set", 'road.road_class="B"', "--set", "reference.levels=[0.0,0.0,0.0]"]
+        _main(["run", os.path.join(CONFIGS, "comfort_iso.toml"), *sets, *road, "--out", d])
+        with open(os.path.join(d, "metrics.json")) as f:
+            res[f"{tyre}_comfort"] = json.load(f)
+    lin, uni = res["linear"], res["unilateral"]
+
+    def pair(n, k, digits=3):
+        return f"{_g(lin[n][k], digits)} → {_g(uni[n][k], digits)}"
+
+    for n in lin:
+        rows.append(
+            f"| {n} | {lin[n]['status']} → {uni[n]['status']} | {pair(n, 'J', 4)} | "
+            f"{pair(n, 'overshoot_pct')} | {pair(n, 'time_off_ground_s')} | "
+            f"{pair(n, 'tyre_load_rms_ratio')} |"
+        )
+    results["tyre"] = res
+    c = {t: res[f"{t}_comfort"]["preview"]["ratio_to_passive"] for t in ("linear", "unilateral")}
+    lines = [
+        "`avss run configs/paper.toml` (eq (5) bump, 2 cm steps), linear tyre → unilateral tyre:",
+        "",
+        "| controller | status | J | overshoot [%] | time off the road [s] | tyre load RMS / static |",
+        "|---|---|---|---|---|---|",
+        *rows,
+        "",
+        "The comfort law on 5 s of ISO 8608 class B at 20 m/s, no steps (`configs/comfort_iso.toml`): a_w / "
+        f"passive {_g(c['linear']['body_acc_wk_rms'])} → {_g(c['unilateral']['body_acc_wk_rms'])}, "
+        f"tyre load RMS / passive {_g(c['linear']['tyre_load_rms_ratio'])} → "
+        f"{_g(c['unilateral']['tyre_load_rms_ratio'])}.",
+    ]
+    return "\n".join(lines)
+
+
 def _ratios(entry: dict) -> str:
     """`a_w / tyre / travel` of a bound.json entry as ratios to passive."""
     r = entry["ratio_to_passive"]
@@ -1433,6 +1479,7 @@ RUNNERS = {
     "tunerandom": section_tunerandom,
     "bound": section_bound,
     "comfortlaw": section_comfortlaw,
+    "tyre": section_tyre,
     "bode": section_bode,
     "perf": section_perf,
     "headline": section_headline,

@@ -71,11 +71,12 @@ TABLE1 = dict(
 )
 
 
-def scipy_open_loop(t_eval, p=None, a=0.11, V=30.0, lam=7.5, t_start=1.25, u=0.0):
+def scipy_open_loop(t_eval, p=None, a=0.11, V=30.0, lam=7.5, t_start=1.25, u=0.0, unilateral=False):
     """Eqs (1)-(16) written out independently in NumPy (exact terms, consistent sign:
     +A x5 on the body, -A x5 on the wheel; Phi as the orifice-law product), with the
     generalised eq (5) bump, integrated by `solve_ivp` (DOP853, tight tolerances) piecewise
-    across the bump's kinks. Returns the states at `t_eval`."""
+    across the bump's kinks. `unilateral`: the tyre pushes but never pulls (its total force
+    `(ms + mu) g + kt (w - x2)` not below 0). Returns the states at `t_eval`."""
     p = dict(TABLE1, **(p or {}))
     t1 = t_start + lam / V
 
@@ -96,11 +97,14 @@ def scipy_open_loop(t_eval, p=None, a=0.11, V=30.0, lam=7.5, t_start=1.25, u=0.0
         )
         z = p["Ps"] - np.sign(x6) * x5
         phi = np.sign(z) * np.sqrt(abs(z))
+        tyre = p["kt"] * (road(t) - x2)
+        if unilateral:
+            tyre = max(tyre, -(p["ms"] + p["mu"]) * 9.81)
         return [
             x3,
             x4,
             (fs + p["A"] * x5) / p["ms"],
-            (-fs - p["A"] * x5 - p["kt"] * (x2 - road(t))) / p["mu"],
+            (-fs - p["A"] * x5 + tyre) / p["mu"],
             p["gamma"] * phi * x6 - p["beta"] * x5 - p["alpha"] * p["A"] * (x3 - x4),
             (u - x6) / p["tau"],
         ]

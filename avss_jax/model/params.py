@@ -37,6 +37,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 # The most samples of one simulated trajectory (`avss_jax.sim.simulate.Simulator`).
+TYRES = ("linear", "unilateral")
 MAX_SAMPLES = 1_000_000  # sim.t_final / sim.Ts (and identify.n_samples x identify.hold)
 
 # Smoothing scales used by `PlantParams.smoothed()` (docs/model.md#smoothing). Chosen small against the
@@ -55,7 +56,10 @@ class PlantParams(eqx.Module):
     """Parameters of eqs (1)-(16), Table 1 defaults.
 
     Field names follow Table 1: `ms, mu, ks_lin, ks_nl, kt, bs_lin, bs_nl, bs_sym, alpha, beta,
-    gamma, A, Ps, tau`, plus `Kv, u_max, x6_max, eps_v, eps_x6, eps_p` (module docstring).
+    gamma, A, Ps, tau`, plus `Kv, u_max, x6_max, eps_v, eps_x6, eps_p` (module docstring), `bypass`
+    (`controllers.passive`) and `tyre` (static): `"linear"`, the paper's tyre spring, or
+    `"unilateral"`, a tyre that leaves the road instead of pulling the wheel down
+    (`plant.tyre_force`, docs/model.md#tyre).
 
     The sign convention is the consistent one (docs/model.md#actuator-sign; Fialho & Balas 2002): the body
     gets `+A x5`, the wheel `-A x5`. Under it a positive `u` makes the travel `y = x2 - x1`
@@ -83,11 +87,14 @@ class PlantParams(eqx.Module):
     eps_x6: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
     eps_p: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
     bypass: Float[Array, ""] = eqx.field(converter=_f, default=0.0)
+    tyre: str = eqx.field(static=True, default="linear")
 
     def __check_init__(self):
         check_positive(self, POSITIVE_FIELDS)
         check_nonnegative(self, NONNEGATIVE_FIELDS)
         _check(self, ("bypass",), lambda v: v <= 1, "must be in [0, 1]")
+        if self.tyre not in TYRES:
+            raise ParameterError("tyre", f"must be one of {', '.join(TYRES)}, got {self.tyre!r}")
 
     def smoothed(
         self,

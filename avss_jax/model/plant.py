@@ -43,6 +43,7 @@ __all__ = [
     "drift",
     "input_vector",
     "travel",
+    "tyre_force",
     "outputs",
     "linearise",
 ]
@@ -188,6 +189,28 @@ def input_vector(p: PlantParams) -> Float[Array, " 6"]:
     return jnp.stack([z, z, z, z, z, p.Kv / p.tau])
 
 
+GRAVITY = 9.81  # m/s^2: the static tyre load is (ms + mu) g
+
+
+def tyre_force(defl: Array, p: PlantParams) -> Array:
+    """The dynamic tyre force `kt (w - x2)` (N, positive: compressed beyond the static load) for
+    the tyre deflection `defl = x2 - w`. With `p.tyre = "unilateral"` it is no lower than minus the
+    static load `(ms + mu) g`: past that the tyre leaves the road and pulls on nothing, where the
+    paper's linear spring (`"linear"`, the default) would pull the wheel back down. The kink at
+    lift-off is in the force, not in the state, so the loop stays differentiable (one-sided
+    derivative at the instant of lift-off)."""
+    f = -p.kt * defl
+    if p.tyre == "unilateral":
+        f = f + _lift(f, p)
+    return f
+
+
+def _lift(f: Array, p: PlantParams) -> Array:
+    """What the unilateral tyre adds to the linear force `f`: `max(0, -(ms + mu) g - f)`, exactly 0
+    while the wheel is on the road (so that there the two tyres give the same bits)."""
+    return jnp.maximum(-(p.ms + p.mu) * GRAVITY - f, 0.0)
+
+
 def vector_field(t: ArrayLike, x: Float[Array, " 6"], args: tuple) -> Float[Array, " 6"]:
     """`dx/dt = f(x) + g(x) u + p(w)`, eq (6), in the diffrax `f(t, y, args)` form.
 
@@ -204,6 +227,8 @@ def vector_field(t: ArrayLike, x: Float[Array, " 6"], args: tuple) -> Float[Arra
     w = road(t)
     valve = spool_command(u, p) / p.tau
     wheel = p.kt * w / p.mu  # eq (10)
+    if p.tyre == "unilateral":  # `tyre_force`: the tyre does not pull the wheel down
+        wheel = wheel + _lift(-p.kt * (x[1] - w), p) / p.mu
     # One `stack` of the six components rather than `drift(...).at[i].add(...)`: each scatter is
     # a separate kernel on the XLA CPU runtime, and this runs 4 times per RK4 step.
     dx[3] = dx[3] + wheel
@@ -223,19 +248,21 @@ def outputs(x: Float[Array, "n 6"], w: Float[Array, " n"], p: PlantParams) -> di
     - `travel` (m), `y = x2 - x1`;
     - `body_acc` (m/s^2), sprung-mass acceleration `dx3/dt` (ride comfort);
     - `tyre_deflection` (m), `x2 - w`;
-    - `tyre_load` (N), dynamic tyre force `kt (x2 - w)` (positive = compressed beyond static);
-    - `tyre_load_ratio`, `|kt (x2 - w)| / ((ms + mu) g)` against the static load (road holding);
+    - `tyre_load` (N), the dynamic tyre force `kt (w - x2)` (`tyre_force`; positive = compressed
+      beyond static);
+    - `tyre_load_ratio`, `|tyre_load| / ((ms + mu) g)` against the static load (road holding);
     - `actuator_force` (N), `A x5` on the body.
     """
     susp, act = _forces(x.T, p)
     defl = x[:, 1] - w
-    static = (p.ms + p.mu) * 9.81
+    static = (p.ms + p.mu) * GRAVITY
+    load = tyre_force(defl, p)
     return {
         "travel": travel(x),
         "body_acc": (susp + act) / p.ms,
         "tyre_deflection": defl,
-        "tyre_load": -p.kt * defl,
-        "tyre_load_ratio": jnp.abs(p.kt * defl) / static,
+        "tyre_load": load,
+        "tyre_load_ratio": jnp.abs(load) / static,
         "actuator_force": act,
     }
 

@@ -33,10 +33,11 @@ Conventions (stated once, used everywhere):
 - **Comfort and road holding**, over the same valid samples: `body_acc_wk_rms`, the
   ISO 2631-1 weighted RMS body acceleration `a_w` (Wk, `avss_jax.model.comfort`; m/s^2);
   `tyre_load_rms_ratio` and `tyre_load_ratio_peak`, the RMS and peak dynamic tyre load
-  `|kt (x2 - w)|` over the static load `(ms + mu) g`; `time_off_ground_s`, the time with the tyre
-  force past the static load in tension (`kt (x2 - w) > (ms + mu) g`: the linear tyre would pull
-  on the road, so the wheel has lifted off); `travel_rms`; `travel_limit_use`, `travel_max` over
-  the stroke `metrics.y_max` (eq (17)'s `y_max`, 10 cm, also the default `sim.travel_limit`).
+  (`model.plant.tyre_force`: `|kt (x2 - w)|` for the linear tyre) over the static load `(ms + mu)
+  g`; `time_off_ground_s`, the time with `kt (x2 - w) > (ms + mu) g` (the linear tyre would pull on
+  the road, the unilateral one carries nothing: the wheel has lifted off); `travel_rms`;
+  `travel_limit_use`, `travel_max` over the stroke `metrics.y_max` (eq (17)'s `y_max`, 10 cm, also
+  the default `sim.travel_limit`).
   `ratios_to_passive` divides each by the passive baseline's (`avss_jax.controllers.Passive`).
 """
 
@@ -236,7 +237,7 @@ def compute_metrics(
         "body_acc_wk_rms": weighted_rms(out["body_acc"], t_final / sol.t.shape[0], valid),
         "tyre_load_rms_ratio": jnp.sqrt(_masked_mean(out["tyre_load_ratio"] ** 2, valid)),
         "time_off_ground_s": (t_final / sol.t.shape[0])
-        * jnp.sum(valid & (out["tyre_load"] < -(plant.ms + plant.mu) * 9.81)),
+        * jnp.sum(valid & (plant.kt * out["tyre_deflection"] > (plant.ms + plant.mu) * 9.81)),
         "travel_rms": jnp.sqrt(_masked_mean(sol.y**2, valid)),
         "travel_limit_use": _masked_max(jnp.abs(sol.y), valid) / settings.y_max,
         "settle_dev": settle_deviation(

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from ..model.comfort import wk_sos
+from ..model.plant import tyre_force
 from .metrics import step_windows, verdicts
 from .simulator import Status
 
@@ -137,7 +138,7 @@ def update(ctx, acc, settings, plant, k, t, sim_valid, x, y, r, u, w, body_acc):
     squares make a running sum non-finite marks the run `nonfinite` from it (`metrics.nonfinite_from`)
     and is not counted, nor is any after it."""
     defl = x[1] - w
-    ratio = jnp.abs(plant.kt * defl) / ctx["static"]
+    ratio = jnp.abs(tyre_force(defl, plant)) / ctx["static"]
     # The filter runs on every sample (as `wk_filter` on the whole trajectory); only the valid
     # ones count.
     wk, aw = _wk(ctx["sos"], acc["wk"], body_acc)

@@ -108,7 +108,8 @@ def loss(theta, scen: Scenario, settings: BoundSettings):
     b = settings.beta
     p_travel = jnp.mean(_hinge(jnp.abs(sol.y) / scen.sim.travel_limit - 1.0, b))
     static = (plant.ms + plant.mu) * G
-    p_contact = jnp.mean(_hinge(out["tyre_load"] / static - 1.0, b))  # `tyre_load` < 0: compressed
+    # off the road where the tyre would pull: `kt (x2 - w)` beyond the static load
+    p_contact = jnp.mean(_hinge(plant.kt * out["tyre_deflection"] / static - 1.0, b))
     obj = aw if settings.objective == "comfort" else J
     L = obj + settings.w_travel * p_travel + settings.w_contact * p_contact
     return jnp.where(jnp.isfinite(L), L, 1e3), {
