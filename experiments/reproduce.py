@@ -115,6 +115,7 @@ FIGURES = {
         ("bound/roadclass.png", "docs/img/bound_roadclass.png"),
         ("bound/C20/figures/loss.png", "docs/img/bound_loss.png"),
     ),
+    "comfortlaw": (("tune_preview/figures/loss.png", "docs/img/preview_loss.png"),),
     "nntune": (
         ("tune_nn/figures/loss.png", "docs/img/nntune_loss.png"),
         ("tune_nn/figures/travel_before_after.png", "docs/img/nntune_travel.png"),

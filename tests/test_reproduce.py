@@ -266,3 +266,35 @@ def test_npc_meets_in_every_member(reproduced):
     assert npc["ensemble"]["verdict"] == "met" and npc["J"] < pid["J"]
     e32 = results["nncontrol"]["npc_ensemble32"]
     assert e32["n"] == 32 and e32["n_meet"] == 32
+
+
+@pytest.mark.slow
+def test_comfort_law_beats_passive_on_class_b_and_contracts(reproduced):
+    """The `comfortlaw` block: `avss tune configs/tune_preview.toml` ends feasible and no worse
+    than its start (the fit to the bound) on the validation roads, every one of them below the
+    passive car's a_w; the shipped law on 5 s of class B at 20 m/s rides below passive with at
+    most 1.1x its RMS tyre load, status ok; on every class a 1e-14 change of the sprung mass moves
+    its travel by at most 1e-9 m."""
+    _, _, results = reproduced
+    r = results["comfortlaw"]
+    before, after = r["tune"]["before"], r["tune"]["after"]
+    assert after["feasible"] and after["score"] <= before["score"] and after["aw_ratio_max"] < 1
+    b = r["roads"]["B"]
+    assert b["status"] == "ok" and b["body_acc_wk_rms"] < 1 and b["tyre_load_rms_ratio"] <= 1.1
+    assert all(v["dy_1e-14_m"] <= 1e-9 for v in r["roads"].values())
+
+
+@pytest.mark.slow
+def test_unilateral_tyre_block(reproduced):
+    """The `tyre` block: on the paper run with the unilateral tyre every FBL that runs to the end
+    with the linear one hits the travel limit after the bump; the PID still runs, and every
+    controller that lifts the wheel and runs to the end with both tyres keeps it off the road
+    longer."""
+    _, _, results = reproduced
+    lin, uni = results["tyre"]["linear"], results["tyre"]["unilateral"]
+    assert set(lin) == set(uni)
+    assert uni["pid"]["status"] == lin["pid"]["status"] == "ok"
+    lifted = [
+        n for n in lin if lin[n]["time_off_ground_s"] > 0 and lin[n]["status"] == uni[n]["status"] == "ok"
+    ]
+    assert lifted and all(uni[n]["time_off_ground_s"] >= lin[n]["time_off_ground_s"] for n in lifted)
