@@ -196,3 +196,13 @@ def test_bad_preview_tune_keys_exit_2(tmp_path, capsys, extra, key):
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith(f"avss: error: {key}"), err
     assert not os.path.exists(out)
+
+
+def test_the_one_sample_linear_loop_refuses_a_preview_law():
+    """The Bode study's one-sample linear loop has no road ahead: it refuses the preview law in
+    one line instead of failing inside its step."""
+    from avss_jax.model.params import PlantParams
+    from avss_jax.sim.transmissibility import linear_loop
+
+    with pytest.raises(ValueError, match="reads the road ahead"):
+        linear_loop(PlantParams(), Preview(), 1e-3)

@@ -36,8 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+TYRES = ("linear", "unilateral")  # `PlantParams.tyre` (`plant.tyre_force`)
 # The most samples of one simulated trajectory (`avss_jax.sim.simulate.Simulator`).
-TYRES = ("linear", "unilateral")
 MAX_SAMPLES = 1_000_000  # sim.t_final / sim.Ts (and identify.n_samples x identify.hold)
 
 # Smoothing scales used by `PlantParams.smoothed()` (docs/model.md#smoothing). Chosen small against the

@@ -8,8 +8,8 @@ the tuner's validation) runs a batch with the metrics accumulated in the carry
 
 **One sample** `k` at `t_k = k Ts`: the controller reads `Measurement(y, x, w, ahead)` (`ahead`:
 the road at `t_k` plus its `preview()` offsets, for a controller with road preview) and the
-reference `r(t_k)`, its input is applied through a zero-order hold, and `simulator.advance` integrates the
-plant to `t_{k+1}`. Failures are values, never exceptions, so a batch is never aborted: the
+reference `r(t_k)`, its input is applied through a zero-order hold, and `simulator.advance`
+integrates the plant to `t_{k+1}`. Failures are values, never exceptions, so a batch is never aborted: the
 first of a non-finite input, a solver failure, a non-finite state or `|y| > travel_limit` sets
 the `Status` and `k_fail = k`, after which the state and the controller are frozen and `u = 0`.
 

@@ -43,7 +43,11 @@ OUTPUTS = ("body_acc", "travel", "tyre_load")
 
 def linear_loop(plant: PlantParams, controller: AbstractController, Ts: float) -> dict[str, np.ndarray]:
     """The Jacobians of the module docstring at the origin: `A, B, E` of the plant the controller
-    runs (`controller.acting_on`), and `Kx, Kc, Kw, Mx, Mc, Mw` of its sampled step."""
+    runs (`controller.acting_on`), and `Kx, Kc, Kw, Mx, Mc, Mw` of its sampled step. A controller
+    with road preview (`preview()`) reads the road ahead, which this one-sample model has not:
+    refused with a `ValueError`."""
+    if controller.preview():
+        raise ValueError(f"{type(controller).__name__} reads the road ahead: no one-sample linear loop")
     plant = controller.acting_on(plant)
     x0 = jnp.zeros(6)
     A = jax.jacfwd(lambda x: vector_field(0.0, x, (plant, Flat(), 0.0)))(x0)

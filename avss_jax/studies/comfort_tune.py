@@ -136,9 +136,12 @@ def _step(theta, state, problem, settings, optimizer):
     if settings.gradient == "reverse":
         (loss, parts), grad = jax.value_and_grad(objective, has_aux=True)(theta, problem, settings)
     else:
-        grad, (loss, parts) = jax.jacfwd(
-            lambda th: (lambda lp: (lp[0], lp))(objective(th, problem, settings)), has_aux=True
-        )(theta)
+
+        def f(th):
+            loss, parts = objective(th, problem, settings)
+            return loss, (loss, parts)
+
+        grad, (loss, parts) = jax.jacfwd(f, has_aux=True)(theta)
     grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
     updates, state = optimizer.update(grad, state, theta)
     return optax.apply_updates(theta, updates), state, loss, parts
