@@ -36,8 +36,11 @@ Sections:
 - `tunerandom`: `python -m experiments.tune_vs_random`: `avss tune configs/tune_fbl_2dof.toml`
   against random search with the same budget and validation in the tuner's neighbourhood.
 - `bound`: `avss bound`, the optimal-control bound: the lowest J of eq (17) that any input of this
-  actuator reaches on the paper scenario, and the lowest a_w on ISO 8608 classes A-C at 10, 20
-  and 30 m/s (`configs/bound_comfort.toml`), against the passive car and the controllers.
+  actuator reaches on the paper scenario, and the lowest a_w on ISO 8608 classes A-D at 10, 20
+  and 30 m/s (`configs/bound_comfort.toml`), beside the comfort law and the best travel tracker.
+- `comfortlaw`: `avss tune configs/tune_preview.toml`, the comfort law with road preview tuned
+  for the ride, and the tuned law on each class at 20 m/s against the passive car.
+- `tyre`: the paper run and the comfort law with the linear and with the unilateral tyre.
 - `sweep`: `avss sweep configs/sweep_speed_height.toml` (V x a, 8 x 8): per controller, the
   scenarios that meet the requirements and those that beat the Table 2 PID on J.
 - `comfort`: `python -m experiments.comfort`: comfort and road holding of every controller as
