@@ -79,6 +79,7 @@ _EXPORTS = {
     "NNFBLContinuous": ".controllers.nnfbl_continuous",
     "NNTwoDOF": ".controllers.nnfbl_2dof",
     "NPC": ".controllers.npc",
+    "Preview": ".controllers.preview",
     # ensembles, sweeps, tuning, identification
     "EnsembleSettings": ".sim.ensemble",
     "perturb": ".sim.ensemble",
@@ -160,6 +161,7 @@ if TYPE_CHECKING:  # the same names, for type checkers and editors
     from .controllers.nnfbl_continuous import NNFBLContinuous as NNFBLContinuous
     from .controllers.npc import NPC as NPC
     from .controllers.pid import PID as PID
+    from .controllers.preview import Preview as Preview
     from .controllers.relay import Relay as Relay
     from .model import plant as plant
     from .model.params import PlantParams as PlantParams

@@ -1,4 +1,5 @@
-"""`avss tune CONFIG --out DIR`: gradient-based retuning of an FBL controller's poles.
+"""`avss tune CONFIG --out DIR`: gradient-based retuning of an FBL controller's poles (a `preview`
+controller is tuned for the ride instead: `avss_jax.cli.tune_comfort`).
 
 Edge code: validates the `[tune]` section, runs `avss_jax.studies.tune.tune`, re-checks before and after
 on the exact plant with hard guards, and writes `tuned.toml`, `history.csv`, `metrics.json` and
@@ -141,7 +142,9 @@ def _resolve_comfort(cfg: dict, raw: dict, t: dict) -> dict:
 
 
 def add_parser(subparsers):
-    p = subparsers.add_parser("tune", help="retune an FBL controller's poles by gradient descent")
+    p = subparsers.add_parser(
+        "tune", help="retune an FBL controller's poles (or a preview law's gains) by gradient descent"
+    )
     add_config_args(p, "TOML config file with a [tune] section", "results/tune")
     p.add_argument("--quiet", action="store_true", help="no per-iteration progress on stderr")
 
