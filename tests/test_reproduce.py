@@ -228,21 +228,32 @@ def test_network_training_descends_to_a_settling_selection(reproduced):
 @pytest.mark.slow
 def test_bound_is_below_every_controller_and_on_its_plateau(reproduced):
     """`avss bound` (the `bound` block): on the paper scenario (J) and on each ISO 8608 road
-    (a_w), the bound is below every controller of this actuator that runs to the end and keeps
-    the travel limit; on classes B and C its exact value decreased by less than 1 % over its
-    last 10 iterations (measured 0.01-0.9 %). On class A the descent is still going at 150
-    iterations (1-2 % per 10; 300 iterations on A at 10 m/s: 0.116 -> 0.081 m/s^2 from iteration
-    100), so there the published value is above the true bound: it is asserted below the
-    controllers only."""
+    (a_w, classes A-D; D without the contact constraint), the bound is below every controller of
+    this actuator that runs to the end and keeps the travel limit; on classes B-D its exact value
+    decreased by less than 1 % over its last 10 iterations (measured 0.0004-0.9 %). On class A the
+    descent is still going at 150 iterations (1-2 % per 10; 300 iterations on A at 10 m/s: 0.116
+    -> 0.081 m/s^2 from iteration 100), so there the published value is above the true bound: it is
+    asserted below the controllers only."""
     _, _, results = reproduced
     b = results["bound"]
     assert len(b["comfort"]) == 12
     for key, r in [("paper_J", b["paper_J"]), *b["comfort"].items()]:
         assert r["below_every_controller"] and r["bound"]["status"] == "ok", (key, r["bound"])
         assert r["last10_rel_change"] is not None and r["last10_rel_change"] >= 0
-        if key[0] in "BC":
+        if key[0] in "BCD":
             assert r["last10_rel_change"] < 0.01, (key, r["last10_rel_change"])
     assert b["paper_J"]["bound"]["J"] < b["paper_J"]["controllers"]["pid"]["J"]
+    # the comfort law rides below passive with no more tyre load on every class A and B road
+    for key, r in b["comfort"].items():
+        if key[0] in "AB":
+            law = r["controllers"][reproduce.COMFORT_LAW]
+            assert law["status"] == "ok", key
+            assert law["ratio_to_passive"]["body_acc_wk_rms"] < 1, key
+            assert law["ratio_to_passive"]["tyre_load_rms_ratio"] <= 1.1, key
+    # on class D no input rides better than the passive car
+    assert all(
+        r["bound"]["ratio_to_passive"]["body_acc_wk_rms"] > 1 for k, r in b["comfort"].items() if k[0] == "D"
+    )
 
 
 @pytest.mark.slow
