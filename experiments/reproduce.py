@@ -169,8 +169,11 @@ POLICIES: dict[str, published.Policy] = {
     # follow the rounding; the claims (below every controller, the plateau) are asserted on
     # results.json by tests/test_reproduce.py
     "bound": published.Policy(chaotic=("re:.",)),
-    # the comfort law's loop contracts: its 1e-14 column is rounding
-    "comfortlaw": published.Policy(free=("1e-14 of ms moves y by [m]",)),
+    # the comfort law's loop contracts (its 1e-14 column is rounding), but its tuning starts from the
+    # bound's descent, whose path follows the rounding (the `bound` block): the tuning line is a draw
+    "comfortlaw": published.Policy(
+        chaotic=("re:^`avss tune configs/tune_preview.toml`",), free=("1e-14 of ms moves y by [m]",)
+    ),
     "tyre": published.Policy(chaotic=_CHAOTIC_CONTROLLERS),
     "comfort": published.Policy(chaotic=(r"re:^\| [^|]+ \| (fbl_fast|fbl_tuned) \|", "re:^Active entries")),
 }
