@@ -41,6 +41,9 @@ def test_perturb_moves_every_field_and_state_by_at_most_rel():
     plants, x0 = perturb(p, 16, rel=1e-9, seed=3)
     assert x0.shape == (16, 6)
     for f in dataclasses.fields(p):
+        if f.metadata.get("static", False):  # `tyre`: the program, not a value
+            assert getattr(plants, f.name) == getattr(p, f.name)
+            continue
         nominal = float(getattr(p, f.name))
         vals = np.asarray(getattr(plants, f.name))
         assert vals.shape == (16,)

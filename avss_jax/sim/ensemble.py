@@ -65,14 +65,15 @@ def perturb(
 
     - `plant`: the nominal plant.
     - `n`: the number of members.
-    - `rel`: the relative perturbation (every field scaled by `1 + rel z`, `z ~ U(-1, 1)`);
+    - `rel`: the relative perturbation (every traced field scaled by `1 + rel z`, `z ~ U(-1, 1)`);
       `rel = 0` gives `n` exact copies at rest.
     - `seed`: the seed of the draws (each field has its own stream, keyed by its name).
 
     **Returns:** `(plants, x0)`: a `PlantParams` whose leaves have a leading axis of `n`, and
     the `(n, 6)` initial states.
     """
-    fields = [f.name for f in dataclasses.fields(plant) if f.init]
+    # the traced fields (a static one, `tyre`, selects the program and is not perturbed)
+    fields = [f.name for f in dataclasses.fields(plant) if f.init and not f.metadata.get("static", False)]
     kp, kx = jax.random.split(jax.random.key(seed))
 
     def z(name):  # one stream per field, keyed by its name: a new field leaves the others' draws
