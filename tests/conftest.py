@@ -1,3 +1,6 @@
+import gc
+
+import jax
 import numpy as np
 import pytest
 
@@ -13,3 +16,13 @@ _runtime.enable_x64()
 @pytest.fixture(autouse=True)
 def _seed():
     np.random.seed(0)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """After each test module, JAX's compiled programs are released: one pytest process compiles
+    some hundreds of large closed-loop programs, and holding all of them to the end of the suite
+    grows its memory with every test added."""
+    yield
+    jax.clear_caches()
+    gc.collect()
