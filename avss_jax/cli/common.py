@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import copy
 import math
 import os
 import re
@@ -433,3 +434,17 @@ def add_config_args(p, config_help: str, default_out: str, set_note: str = "") -
         metavar="SECTION.KEY=VALUE",
         help="override a config value (repeatable)" + (f"; {set_note}" if set_note else ""),
     )
+
+
+def tuned_config(cfg: dict, name: str, keys: dict) -> dict:
+    """`tuned.toml`'s content: the resolved `cfg` with the controller `name`'s `keys` replaced,
+    and the `None` defaults that `resolve` filled in (`u_max`, `[model]`, `[metrics]`) left out."""
+    tuned = copy.deepcopy(cfg)
+    for c in tuned["controllers"]:
+        if c["name"] == name:
+            c.update(keys)
+            if c.get("u_max") is None:
+                c.pop("u_max", None)
+    for sec in ("model", "metrics"):
+        tuned[sec] = {k: v for k, v in tuned[sec].items() if v is not None}
+    return tuned

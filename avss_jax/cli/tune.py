@@ -51,7 +51,7 @@ from ..studies.tune_objective import Problem
 from ..studies.tune_scenarios import jitter, make_scenarios
 from ..studies.tune_settings import TuneConfig, TuneSettings
 from ..studies.tune_validation import Validation, evaluate_set, trajectory, validate
-from .common import AtomicDir, add_config_args, metrics_to_json, read_config, write_toml
+from .common import AtomicDir, add_config_args, metrics_to_json, read_config, tuned_config, write_toml
 from .tune_comfort import run_comfort
 
 
@@ -312,19 +312,12 @@ def run(args) -> int:
             "fit_on_identified_loop": fits,
             "model_file": "networks",
         }
-    tuned = copy.deepcopy(cfg)
-    for c in tuned["controllers"]:
-        if c["name"] == name:
-            c["poles"] = after["poles"]
-            c["prefilter_pole"] = after["prefilter_pole"]
-            if "sky" in after:
-                c["sky"] = after["sky"]
-            if t["train"]:
-                c["model_file"] = "networks"  # beside tuned.toml (relative paths: the config's folder)
-            if c.get("u_max") is None:
-                c.pop("u_max", None)
-    for sec in ("model", "metrics"):  # resolve() fills None defaults: leave them implicit
-        tuned[sec] = {k: v for k, v in tuned[sec].items() if v is not None}
+    keys = {"poles": after["poles"], "prefilter_pole": after["prefilter_pole"]}
+    if "sky" in after:
+        keys["sky"] = after["sky"]
+    if t["train"]:
+        keys["model_file"] = "networks"  # beside tuned.toml (relative paths: the config's folder)
+    tuned = tuned_config(cfg, name, keys)
     selection = {
         "iteration": res.best_iteration,
         "iterations_run": len(res.history) - 1,

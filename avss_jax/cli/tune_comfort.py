@@ -8,7 +8,6 @@ writes `tuned.toml`, `history.csv`, `metrics.json` and `figures/` atomically.
 
 from __future__ import annotations
 
-import copy
 import csv
 import json
 import os
@@ -24,8 +23,9 @@ from ..model.schema import esc, keys_of
 from ..studies import bound as bound_study
 from ..studies import comfort_tune
 from ..studies.tune import make_optimizer
+from ..studies.tune_scenarios import _stack
 from ..studies.tune_settings import TuneSettings
-from .common import AtomicDir, write_toml
+from .common import AtomicDir, tuned_config, write_toml
 
 VALIDATION_SEED_OFFSET = 1000  # validation phases: seeds `seed + 1000 + j`, never tuned on
 
@@ -33,9 +33,7 @@ VALIDATION_SEED_OFFSET = 1000  # validation phases: seeds `seed + 1000 + j`, nev
 def _roads(road_cfg: dict, seeds, speeds):
     """The ISO 8608 roads of the config's class at every speed, one per seed, batched."""
     roads = [build_road({**road_cfg, "seed": int(s), "V": float(v)}) for v in speeds for s in seeds]
-    return jax.tree.map(lambda *a: jnp.stack(a), *roads), [
-        {"V": float(v), "seed": int(s)} for v in speeds for s in seeds
-    ]
+    return _stack(roads), [{"V": float(v), "seed": int(s)} for v in speeds for s in seeds]
 
 
 def run_comfort(args, cfg: dict, scen, t: dict) -> int:
@@ -88,15 +86,8 @@ def run_comfort(args, cfg: dict, scen, t: dict) -> int:
     before = comfort_tune.validate(problem, res.theta0, settings)
     after = res.validation
     tuned_ctrl = problem.controller_at(jnp.asarray(res.theta))
-    tuned = copy.deepcopy(cfg)
-    for c in tuned["controllers"]:
-        if c["name"] == name:
-            c["gains"] = [float(v) for v in np.asarray(tuned_ctrl.gains)]
-            c["taps"] = [float(v) for v in np.asarray(tuned_ctrl.taps)]
-            if c.get("u_max") is None:
-                c.pop("u_max", None)
-    for sec in ("model", "metrics"):  # resolve() fills None defaults: leave them implicit
-        tuned[sec] = {k: v for k, v in tuned[sec].items() if v is not None}
+    gains = {k: [float(v) for v in np.asarray(getattr(tuned_ctrl, k))] for k in ("gains", "taps")}
+    tuned = tuned_config(cfg, name, gains)
     selection = {
         "iteration": res.best_iteration,
         "iterations_run": len(res.history) - 1,
